@@ -1,0 +1,261 @@
+"""Stage runner: stage order, skip-by-hash, local/Ray executors, progress, per-song failure isolation.
+
+A stage is a module in :mod:`pandora_data.stages` exposing ``STAGE = StageSpec(...)``. The runner
+hashes the files and parameters a stage declares as inputs; when a song's report for that stage
+records the same hashes and every declared output exists, the stage is skipped. The report is written
+last, after all outputs have been renamed into place, so it marks a finished stage.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import json
+import multiprocessing as mp
+import platform
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pandora_data.errors import PandoraError
+from pandora_data.manifest import Song
+from pandora_data.workdir import SongDir, clean_temporaries, file_hash, text_hash, write_json
+
+STAGE_ORDER: tuple[str, ...] = ("fetch", "track", "calibrate", "depth", "align", "retarget")
+_VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopianist", "pretty_midi",
+                     "librosa", "pyarrow", "av", "yt-dlp", "torch")
+REPORT_VERSION = 1
+_POLL_S = 0.2  # how often the parent refreshes progress from worker messages
+
+
+ProgressFn = Callable[[str, int | None, int], None]  # (description, total or None, advance)
+
+
+@dataclass
+class StageContext:
+    """What a stage gets to work with.
+
+    Attributes:
+        song: the manifest record.
+        wd: the song's work-dir paths.
+        options: stage options from the CLI/config, e.g. ``{"fetch.max_height": 720}``.
+        log: prints one line to the user (through the progress console).
+        progress: ``progress(description, total, advance)`` drives the frames bar.
+    """
+
+    song: Song
+    wd: SongDir
+    options: dict[str, Any] = field(default_factory=dict)
+    log: Callable[[str], None] = print
+    progress: ProgressFn = lambda desc, total, adv: None
+
+    def opt(self, key: str, default: Any = None) -> Any:
+        return self.options.get(key, default)
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A stage's contract with the runner.
+
+    Attributes:
+        name: stage name, one of :data:`STAGE_ORDER`.
+        run: does the work; writes outputs atomically; returns report fields (counts, quality...).
+        inputs: named input files (hashed by content) of a song.
+        params: named parameters that change the output (hashed with the inputs).
+        outputs: files that must exist for the stage to count as finished.
+        applies: False where the stage has nothing to do for a song (e.g. track on MIDI-only).
+    """
+
+    name: str
+    run: Callable[[StageContext], dict[str, Any]]
+    inputs: Callable[[StageContext], dict[str, Path | None]]
+    outputs: Callable[[StageContext], list[Path]]
+    params: Callable[[StageContext], dict[str, Any]] = lambda ctx: {}
+    applies: Callable[[Song], bool] = lambda song: True
+
+
+def load_stage(name: str) -> StageSpec:
+    if name not in STAGE_ORDER:
+        raise PandoraError(f"unknown stage {name!r}; stages are: {', '.join(STAGE_ORDER)}")
+    mod = importlib.import_module(f"pandora_data.stages.{name}")
+    return mod.STAGE
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for p in _VERSION_PACKAGES:
+        try:
+            out[p] = importlib.metadata.version(p)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _input_hashes(spec: StageSpec, ctx: StageContext) -> dict[str, Any]:
+    hashes: dict[str, Any] = {}
+    for key, path in spec.inputs(ctx).items():
+        if path is None:
+            hashes[key] = None
+        else:
+            p = Path(path)
+            if not p.exists():
+                raise PandoraError(
+                    f"song {ctx.song.id!r}: stage {spec.name} needs {p} (input {key!r}); "
+                    "run the earlier stages first (or `pandora-data build`)"
+                )
+            hashes[key] = {"path": str(p), "hash": file_hash(p)}
+    params = spec.params(ctx)
+    hashes["params"] = {"value": params, "hash": text_hash(json.dumps(params, sort_keys=True))}
+    return hashes
+
+
+def _same_inputs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
+    if not old or old.get("report_version") != REPORT_VERSION or old.get("status") != "ok":
+        return False
+
+    def h(d: dict) -> dict:
+        return {k: (v or {}).get("hash") if isinstance(v, dict) else v for k, v in d.items()}
+
+    return h(old.get("inputs", {})) == h(new)
+
+
+def run_stage(name: str, ctx: StageContext, force: bool = False) -> dict[str, Any]:
+    """Runs one stage for one song unless its report shows identical inputs. Returns the report."""
+    spec = load_stage(name)
+    wd = ctx.wd
+    if not spec.applies(ctx.song):
+        report = {"stage": name, "song": ctx.song.id, "status": "not-applicable",
+                  "report_version": REPORT_VERSION}
+        write_json(wd.report(name), report)
+        return report
+    wd.root.mkdir(parents=True, exist_ok=True)
+    clean_temporaries(wd.root)
+    inputs = _input_hashes(spec, ctx)
+    old = wd.read_report(name)
+    if not force and _same_inputs(old, inputs) and all(p.exists() for p in spec.outputs(ctx)):
+        old["skipped"] = True
+        return old
+    t0 = time.perf_counter()
+    body = spec.run(ctx)
+    report = {
+        "stage": name,
+        "song": ctx.song.id,
+        "status": "ok",
+        "report_version": REPORT_VERSION,
+        "inputs": inputs,
+        "provenance": ctx.song.provenance(),
+        "versions": package_versions(),
+        **body,
+        "timing_s": round(time.perf_counter() - t0, 3),
+        "outputs": {str(p.relative_to(wd.root)): file_hash(p) for p in spec.outputs(ctx)
+                    if p.exists()},
+    }
+    write_json(wd.report(name), report)
+    report["skipped"] = False
+    return report
+
+
+def stages_through(last: str) -> list[str]:
+    return list(STAGE_ORDER[: STAGE_ORDER.index(last) + 1])
+
+
+@dataclass
+class SongResult:
+    song: str
+    ok: bool
+    reports: dict[str, dict] = field(default_factory=dict)
+    error: str = ""
+
+
+def _run_song(song: Song, workdir: str, stages: Sequence[str], options: dict, force: bool,
+              queue: Any = None) -> SongResult:
+    """Runs ``stages`` for one song; never raises (errors become the result)."""
+    def log(msg: str) -> None:
+        if queue is not None:
+            queue.put(("log", song.id, msg, None, 0))
+        else:
+            print(msg)
+
+    def progress(desc: str, total: int | None, advance: int) -> None:
+        if queue is not None:
+            queue.put(("progress", song.id, desc, total, advance))
+
+    ctx = StageContext(song=song, wd=SongDir.of(workdir, song.id), options=options, log=log,
+                       progress=progress)
+    res = SongResult(song=song.id, ok=True)
+    for st in stages:
+        if queue is not None:
+            queue.put(("stage", song.id, st, None, 0))
+        try:
+            res.reports[st] = run_stage(st, ctx, force=force)
+        except PandoraError as e:
+            res.ok, res.error = False, f"{st}: {e}"
+            break
+        except Exception as e:  # noqa: BLE001 - one song's crash must not stop the others
+            res.ok = False
+            res.error = f"{st}: internal error {type(e).__name__}: {e}"
+            tb = traceback.format_exc()
+            ctx.wd.root.mkdir(parents=True, exist_ok=True)
+            (ctx.wd.root / f"{st}.traceback.txt").write_text(tb)
+            break
+    return res
+
+
+def run_songs(
+    songs: Sequence[Song],
+    workdir: Path | str,
+    stages: Sequence[str],
+    options: dict | None = None,
+    force: bool = False,
+    jobs: int = 1,
+    executor: str = "local",
+    show_progress: bool = True,
+) -> list[SongResult]:
+    """Runs ``stages`` for every song, in manifest order of results.
+
+    Args:
+        jobs: worker processes for the local executor (1 = in this process).
+        executor: "local" or "ray" (Ray tasks per song; ``options['ray.address']`` to join a cluster).
+    """
+    options = dict(options or {})
+    workdir = str(workdir)
+    if executor == "ray":
+        from pandora_data.scale import run_songs_ray
+
+        return run_songs_ray(songs, workdir, stages, options, force, _run_song)
+    if executor != "local":
+        raise PandoraError(f"unknown executor {executor!r}; use 'local' or 'ray'")
+    from pandora_data.progress import SongProgress
+
+    with SongProgress(len(songs), enabled=show_progress) as prog:
+        if jobs <= 1:
+            results = []
+            for s in songs:
+                prog.start_song(s.id)
+                results.append(_run_song(s, workdir, stages, options, force, prog.queue))
+                prog.drain()
+                prog.finish_song(s.id, results[-1].ok)
+            return results
+        ctx = mp.get_context("spawn")
+        mgr = ctx.Manager()
+        queue = mgr.Queue()
+        prog.queue = queue
+        by_id: dict[str, SongResult] = {}
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            futs = {pool.submit(_run_song, s, workdir, list(stages), options, force, queue): s
+                    for s in songs}
+            pending = set(futs)
+            while pending:
+                done, pending = wait(pending, timeout=_POLL_S)
+                prog.drain()
+                for f in done:
+                    r = f.result()
+                    by_id[r.song] = r
+                    prog.finish_song(r.song, r.ok)
+            prog.drain()
+        mgr.shutdown()
+        return [by_id[s.id] for s in songs]
