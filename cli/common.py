@@ -1,0 +1,28 @@
+"""Shared CLI plumbing: one console, and user errors as one red line with a non-zero exit."""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Iterator
+
+import typer
+from rich.console import Console
+
+console = Console(stderr=True, highlight=False)
+
+# Third-party import noise (GLFW without a display, pydub without ffmpeg) is not the user's concern.
+warnings.filterwarnings("ignore", module="glfw")
+warnings.filterwarnings("ignore", module="pydub")
+
+
+@contextlib.contextmanager
+def fail_on_user_error() -> Iterator[None]:
+    """Turns :class:`PandoraError` into ``error: <message>`` and exit code 2, no traceback."""
+    from pandora_data.errors import PandoraError
+
+    try:
+        yield
+    except PandoraError as e:
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2) from None

@@ -1,0 +1,254 @@
+"""`pandora-data`: per-song dataset stages, build, shards, view. Thin: parse, call, print."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from cli.common import console, fail_on_user_error
+
+app = typer.Typer(
+    name="pandora-data",
+    help="Turn piano videos + MIDI into RoboPianist datasets (stages, shards, Rerun view).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+Target = Annotated[str, typer.Argument(help="Manifest (.toml), or one video/MIDI path or URL.")]
+Workdir = Annotated[Path, typer.Option("--workdir", "-w", help="Per-song work folder root.")]
+MidiOpt = Annotated[str | None, typer.Option("--midi", help="MIDI for a single video target.")]
+SongOpt = Annotated[list[str] | None, typer.Option("--song", help="Only these song ids.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Rerun even if inputs are unchanged.")]
+JobsOpt = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Songs in parallel.")]
+ExecOpt = Annotated[str, typer.Option("--executor", help="local | ray")]
+RayOpt = Annotated[str | None, typer.Option("--ray-address", help="Existing Ray cluster.")]
+HeightOpt = Annotated[int, typer.Option("--max-height", help="fetch: video height cap (px).")]
+ModelOpt = Annotated[Path | None, typer.Option("--model", help="track: HandLandmarker .task.")]
+NoSmoothOpt = Annotated[bool, typer.Option("--no-smooth", help="track: no One-Euro smoothing.")]
+BackendOpt = Annotated[str, typer.Option("--depth-backend", help="depth: auto|plane|depth-anything")]
+WeightsOpt = Annotated[Path | None, typer.Option("--depth-weights", help="DepthAnything dir.")]
+StrideOpt = Annotated[int, typer.Option("--depth-stride", min=1, help="depth: net every N frames.")]
+
+_DEFAULT_WORKDIR = Path("work")
+
+
+def _options(max_height: int, model: Path | None, no_smooth: bool, depth_backend: str,
+             depth_weights: Path | None, depth_stride: int, ray_address: str | None) -> dict:
+    opts: dict = {
+        "fetch.max_height": max_height,
+        "track.smooth": not no_smooth,
+        "depth.backend": depth_backend,
+        "depth.stride": depth_stride,
+    }
+    if model is not None:
+        opts["track.model"] = str(model)
+    if depth_weights is not None:
+        opts["depth.weights"] = str(depth_weights)
+    if ray_address:
+        opts["ray.address"] = ray_address
+    return opts
+
+
+def _select(target: str, midi: str | None, songs: list[str] | None):
+    from pandora_data import manifest
+    from pandora_data.errors import PandoraError
+
+    all_songs = manifest.load_any(target, midi)
+    if not songs:
+        return all_songs
+    known = {s.id for s in all_songs}
+    missing = [s for s in songs if s not in known]
+    if missing:
+        raise PandoraError(f"{target}: no song {missing[0]!r}; songs are: {', '.join(sorted(known))}")
+    return [s for s in all_songs if s.id in songs]
+
+
+def _run(stages: list[str], target: str, workdir: Path, midi: str | None, song: list[str] | None,
+         force: bool, jobs: int, executor: str, options: dict) -> list:
+    from pandora_data import runner
+
+    selected = _select(target, midi, song)
+    results = runner.run_songs(selected, workdir, stages, options=options, force=force, jobs=jobs,
+                               executor=executor)
+    failed = [r for r in results if not r.ok]
+    for r in results:
+        if r.ok:
+            parts = []
+            for st, rep in r.reports.items():
+                status = "skipped" if rep.get("skipped") else rep.get("status", "ok")
+                parts.append(f"{st}:{status}")
+            console.print(f"[green]ok[/green] {r.song}  " + " ".join(parts))
+    for r in failed:
+        console.print(f"[red]FAILED[/red] {r.song}: {r.error}")
+    if failed:
+        console.print(f"[red]{len(failed)} of {len(results)} songs failed[/red]")
+        raise typer.Exit(1)
+    return results
+
+
+def _stage_command(stage: str) -> None:
+    from pandora_data.runner import stages_through
+
+    def cmd(
+        target: Target,
+        workdir: Workdir = _DEFAULT_WORKDIR,
+        midi: MidiOpt = None,
+        song: SongOpt = None,
+        force: ForceOpt = False,
+        jobs: JobsOpt = 1,
+        executor: ExecOpt = "local",
+        ray_address: RayOpt = None,
+        max_height: HeightOpt = 720,
+        model: ModelOpt = None,
+        no_smooth: NoSmoothOpt = False,
+        depth_backend: BackendOpt = "auto",
+        depth_weights: WeightsOpt = None,
+        depth_stride: StrideOpt = 5,
+        upstream: Annotated[bool, typer.Option(
+            "--with-upstream/--only", help="Also run (or skip-check) the earlier stages.")] = True,
+    ) -> None:
+        with fail_on_user_error():
+            stages = stages_through(stage) if upstream else [stage]
+            opts = _options(max_height, model, no_smooth, depth_backend, depth_weights,
+                            depth_stride, ray_address)
+            _run(stages, target, workdir, midi, song, force, jobs, executor, opts)
+
+    cmd.__doc__ = f"Run the {stage} stage (and, unless --only, the stages before it) per song."
+    app.command(name=stage)(cmd)
+
+
+for _stage in ("fetch", "track", "calibrate", "depth", "align", "retarget"):
+    _stage_command(_stage)
+
+
+@app.command()
+def build(
+    target: Target,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Shard dataset folder to write.")],
+    workdir: Workdir = _DEFAULT_WORKDIR,
+    midi: MidiOpt = None,
+    song: SongOpt = None,
+    force: ForceOpt = False,
+    jobs: JobsOpt = 1,
+    executor: ExecOpt = "local",
+    ray_address: RayOpt = None,
+    max_height: HeightOpt = 720,
+    model: ModelOpt = None,
+    no_smooth: NoSmoothOpt = False,
+    depth_backend: BackendOpt = "auto",
+    depth_weights: WeightsOpt = None,
+    depth_stride: StrideOpt = 5,
+) -> None:
+    """Run every stage for every song, then write LeRobot-v3 episode shards."""
+    with fail_on_user_error():
+        from pandora_data import shards
+        from pandora_data.runner import STAGE_ORDER
+
+        opts = _options(max_height, model, no_smooth, depth_backend, depth_weights, depth_stride,
+                        ray_address)
+        results = _run(list(STAGE_ORDER), target, workdir, midi, song, force, jobs, executor, opts)
+        selected = _select(target, midi, song)
+        summary = shards.build_from_workdir(selected, workdir, out)
+        for r in results:
+            rep = r.reports.get("retarget", {})
+            rp = rep.get("replay") or {}
+            if rp:
+                console.print(f"  {r.song}: replay F1 {rp.get('f1', float('nan')):.3f}, "
+                              f"onset F1 {rp.get('onset_f1', float('nan')):.3f}")
+        console.print(f"wrote {out}: {json.dumps(summary, default=str)}")
+
+
+@app.command()
+def validate(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder.")]) -> None:
+    """Check a shard dataset: schema, index continuity, NaN/inf, stats vs data."""
+    with fail_on_user_error():
+        from pandora_data import shards
+
+        problems = shards.validate(shards_dir)
+        if problems:
+            for p in problems:
+                console.print(f"[red]invalid[/red] {p}")
+            raise typer.Exit(1)
+        console.print(f"[green]valid[/green] {shards_dir}")
+
+
+@app.command()
+def info(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder.")],
+         as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
+    """Songs, frames, duration and features of a shard dataset."""
+    with fail_on_user_error():
+        from pandora_data import shards
+
+        d = shards.info(shards_dir)
+        if as_json:
+            print(json.dumps(d, indent=2, default=str))
+            return
+        from rich.table import Table
+
+        t = Table(title=str(shards_dir))
+        for c in ("song", "frames", "duration (s)"):
+            t.add_column(c)
+        for s in d["songs"]:
+            t.add_row(str(s["id"]), str(s["frames"]), f"{s['duration_s']:.1f}")
+        console.print(t)
+        console.print(f"{d['total_frames']} frames, {d['duration_s']:.1f} s")
+        for f in d["features"]:
+            console.print(f"  {f['name']}: {f['dtype']} {f['shape']}")
+
+
+@app.command()
+def models(
+    task: Annotated[Path | None, typer.Option("--task", help="Use this .task file.")] = None,
+    cache_dir: Annotated[Path | None, typer.Option("--cache-dir", help="Model cache.")] = None,
+) -> None:
+    """Provision the MediaPipe HandLandmarker model (.task) and say where it came from."""
+    with fail_on_user_error():
+        from pandora_data.vision import models as vmodels
+
+        m = vmodels.provision(task=task, cache_dir=cache_dir, log=console.print)
+        console.print(f"hand model: {m.path} ({m.how})")
+
+
+@app.command()
+def view(
+    target: Target,
+    song: Annotated[str, typer.Option("--song", help="Song id to show.")],
+    workdir: Workdir = _DEFAULT_WORKDIR,
+    midi: MidiOpt = None,
+    save: Annotated[Path | None, typer.Option("--save", help="Write an .rrd file.")] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer.")] = False,
+    serve: Annotated[bool, typer.Option("--serve", help="Serve to a web viewer.")] = False,
+    max_frames: Annotated[int | None, typer.Option("--max-frames")] = None,
+) -> None:
+    """Log one song's video, landmarks, keys and 3D fingertips to Rerun."""
+    with fail_on_user_error():
+        from pandora_data import viz
+        from pandora_data.errors import PandoraError
+        from pandora_data.workdir import SongDir
+
+        if not (save or spawn or serve):
+            raise PandoraError("view: say where to show it: --save out.rrd, --spawn or --serve")
+        (s,) = _select(target, midi, [song])
+        counts = viz.log_song(s, SongDir.of(workdir, s.id), save=save, spawn=spawn, serve=serve,
+                              max_frames=max_frames)
+        console.print(f"logged {s.id}: {json.dumps(counts, default=str)}"
+                      + (f" -> {save}" if save else ""))
+
+
+def main() -> None:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    try:
+        app()
+    except KeyboardInterrupt:
+        console.print("[red]interrupted[/red]: finished stages are kept; rerun to resume")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,172 @@
+"""Video decoding with PyAV as a stream: probe, frame iteration with decoded timestamps, counting.
+
+Frames are decoded one at a time and yielded as RGB arrays, so a video never sits in memory whole.
+Timestamps come from each decoded frame's presentation time (container metadata such as frame
+counts is often wrong, e.g. for WMV), rebased so the first decoded frame is at 0 s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from pandora_data.errors import StageError
+
+_FALLBACK_FPS = 30.0  # only when a stream declares no rate at all and no timestamps are usable
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What a video stream declares.
+
+    Attributes:
+        width, height: frame size (px).
+        fps: the stream's average frame rate (frames/s).
+        duration: container duration (s), 0 when unknown.
+        codec: the video codec name.
+        has_audio: whether the container has an audio stream.
+    """
+
+    width: int
+    height: int
+    fps: float
+    duration: float
+    codec: str = ""
+    has_audio: bool = False
+
+    def as_dict(self) -> dict:
+        return {"width": self.width, "height": self.height, "fps": self.fps,
+                "duration": self.duration, "codec": self.codec, "has_audio": self.has_audio}
+
+
+def _open(path: Path | str) -> av.container.InputContainer:
+    p = Path(path)
+    if not p.is_file():
+        raise StageError(f"{p}: video not found")
+    if p.stat().st_size == 0:
+        raise StageError(f"{p}: video file is empty (0 bytes); fetch it again with --force")
+    try:
+        c = av.open(str(p))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as e:
+        raise StageError(f"{p}: not a readable video ({_why(e)}); check the file or re-fetch it"
+                         ) from None
+    if not c.streams.video:
+        c.close()
+        raise StageError(f"{p}: has no video stream; give a video file")
+    return c
+
+
+def _why(e: Exception) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def _rate(stream: av.video.stream.VideoStream) -> float:
+    for r in (stream.average_rate, stream.guessed_rate, stream.base_rate):
+        if r:
+            return float(r)
+    return _FALLBACK_FPS
+
+
+def probe(path: Path | str) -> VideoInfo:
+    """Reads the stream header of a video.
+
+    Raises:
+        StageError: missing, empty or unreadable file, or no video stream.
+    """
+    c = _open(path)
+    try:
+        s = c.streams.video[0]
+        duration = float(c.duration / av.time_base) if c.duration else 0.0
+        return VideoInfo(width=int(s.codec_context.width), height=int(s.codec_context.height),
+                         fps=_rate(s), duration=duration, codec=s.codec_context.name or "",
+                         has_audio=bool(c.streams.audio))
+    finally:
+        c.close()
+
+
+def iter_frames(path: Path | str, stride: int = 1, start: int = 0, stop: int | None = None
+                ) -> Iterator[tuple[int, float, np.ndarray]]:
+    """Streams decoded frames.
+
+    Args:
+        path: the video file.
+        stride: yield every ``stride``-th decoded frame (indices still count every frame).
+        start: first decoded frame index to yield.
+        stop: decoded frame index to stop before (None = to the end).
+
+    Yields:
+        ``(frame_index, timestamp_s, rgb)`` with ``rgb`` a (height, width, 3) uint8 array and
+        ``timestamp_s`` the presentation time in seconds from the first frame.
+
+    Raises:
+        StageError: unreadable file, or the stream decodes no frame at all.
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    c = _open(path)
+    p = Path(path)
+    try:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"  # frame/slice threads inside FFmpeg; output order is unchanged
+        rate = _rate(s)
+        t0: float | None = None
+        last_t = -np.inf
+        i = -1
+        try:
+            for frame in c.decode(s):
+                i += 1
+                t = _frame_time(frame, i, rate)
+                if t0 is None:
+                    t0 = t
+                t -= t0
+                # Broken timestamps (repeats, jumps back) would break MediaPipe's strictly
+                # increasing clock; fall back to a step of one frame period.
+                if t <= last_t:
+                    t = last_t + 1.0 / rate
+                last_t = t
+                if stop is not None and i >= stop:
+                    break
+                if i < start or (i - start) % stride:
+                    continue
+                yield i, t, frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as e:
+            if i < 0:
+                raise StageError(f"{p}: decodes no frame ({_why(e)}); the file is damaged or "
+                                 "not a video") from None
+            # A damaged tail: keep what decoded, like every player does.
+            return
+        if i < 0:
+            raise StageError(f"{p}: decodes no frame; the file is damaged or not a video")
+    finally:
+        c.close()
+
+
+def _frame_time(frame: av.VideoFrame, index: int, rate: float) -> float:
+    if frame.pts is not None and frame.time_base is not None:
+        return float(Fraction(frame.pts) * frame.time_base)
+    return index / rate
+
+
+def count_frames(path: Path | str) -> int:
+    """Number of decoded frames (decodes the whole stream; metadata counts are unreliable)."""
+    c = _open(path)
+    n = 0
+    try:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        try:
+            for _ in c.decode(s):
+                n += 1
+        except av.error.FFmpegError as e:
+            if n == 0:
+                raise StageError(f"{Path(path)}: decodes no frame ({_why(e)})") from None
+    finally:
+        c.close()
+    if n == 0:
+        raise StageError(f"{Path(path)}: decodes no frame; the file is damaged or not a video")
+    return n
