@@ -34,15 +34,18 @@ NoSmoothOpt = Annotated[bool, typer.Option("--no-smooth", help="track: no One-Eu
 BackendOpt = Annotated[str, typer.Option("--depth-backend", help="depth: auto|plane|depth-anything")]
 WeightsOpt = Annotated[Path | None, typer.Option("--depth-weights", help="DepthAnything dir.")]
 StrideOpt = Annotated[int, typer.Option("--depth-stride", min=1, help="depth: net every N frames.")]
+TrackJobsOpt = Annotated[int, typer.Option("--track-jobs", min=1, help="track: processes per video.")]
 
 _DEFAULT_WORKDIR = Path("work")
 
 
 def _options(max_height: int, model: Path | None, no_smooth: bool, depth_backend: str,
-             depth_weights: Path | None, depth_stride: int, ray_address: str | None) -> dict:
+             depth_weights: Path | None, depth_stride: int, ray_address: str | None,
+             track_jobs: int = 1) -> dict:
     opts: dict = {
         "fetch.max_height": max_height,
         "track.smooth": not no_smooth,
+        "track.jobs": track_jobs,
         "depth.backend": depth_backend,
         "depth.stride": depth_stride,
     }
@@ -110,13 +113,14 @@ def _stage_command(stage: str) -> None:
         depth_backend: BackendOpt = "auto",
         depth_weights: WeightsOpt = None,
         depth_stride: StrideOpt = 5,
+        track_jobs: TrackJobsOpt = 1,
         upstream: Annotated[bool, typer.Option(
             "--with-upstream/--only", help="Also run (or skip-check) the earlier stages.")] = True,
     ) -> None:
         with fail_on_user_error():
             stages = stages_through(stage) if upstream else [stage]
             opts = _options(max_height, model, no_smooth, depth_backend, depth_weights,
-                            depth_stride, ray_address)
+                            depth_stride, ray_address, track_jobs)
             _run(stages, target, workdir, midi, song, force, jobs, executor, opts)
 
     cmd.__doc__ = f"Run the {stage} stage (and, unless --only, the stages before it) per song."
@@ -144,6 +148,7 @@ def build(
     depth_backend: BackendOpt = "auto",
     depth_weights: WeightsOpt = None,
     depth_stride: StrideOpt = 5,
+    track_jobs: TrackJobsOpt = 1,
 ) -> None:
     """Run every stage for every song, then write LeRobot-v3 episode shards."""
     with fail_on_user_error():
@@ -151,7 +156,7 @@ def build(
         from pandora_data.runner import STAGE_ORDER
 
         opts = _options(max_height, model, no_smooth, depth_backend, depth_weights, depth_stride,
-                        ray_address)
+                        ray_address, track_jobs)
         results = _run(list(STAGE_ORDER), target, workdir, midi, song, force, jobs, executor, opts)
         selected = _select(target, midi, song)
         summary = shards.build_from_workdir(selected, workdir, out)
@@ -237,8 +242,18 @@ def view(
         (s,) = _select(target, midi, [song])
         counts = viz.log_song(s, SongDir.of(workdir, s.id), save=save, spawn=spawn, serve=serve,
                               max_frames=max_frames)
+        keep = counts.pop("recording", None)  # the gRPC server lives as long as this object
         console.print(f"logged {s.id}: {json.dumps(counts, default=str)}"
                       + (f" -> {save}" if save else ""))
+        if serve:
+            import time
+
+            console.print(f"serving at {counts.get('uri', '?')}; Ctrl-C to stop")
+            try:
+                while True:
+                    time.sleep(1)
+            except KeyboardInterrupt:
+                del keep
 
 
 def main() -> None:

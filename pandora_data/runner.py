@@ -226,7 +226,8 @@ def run_songs(
     if executor == "ray":
         from pandora_data.scale import run_songs_ray
 
-        return run_songs_ray(songs, workdir, stages, options, force, _run_song)
+        return run_songs_ray(songs, workdir, stages, options, force, _run_song,
+                             show_progress=show_progress)
     if executor != "local":
         raise PandoraError(f"unknown executor {executor!r}; use 'local' or 'ray'")
     from pandora_data.progress import SongProgress

@@ -34,6 +34,13 @@ from typing import Any
 
 _HASH_CHUNK_BYTES = 1 << 20
 _TMP_PREFIX = ".tmp-"
+_FILE_MODE = 0o666  # like open(): the user's umask decides, not mkstemp's private 0600
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 @dataclass(frozen=True)
@@ -142,6 +149,8 @@ def atomic_path(dest: Path | str) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            os.chmod(tmp_path, _FILE_MODE & ~_umask())
         os.replace(tmp_path, dest)
     finally:
         if tmp_path.exists():

@@ -2,7 +2,8 @@
 
 Frames are decoded one at a time and yielded as RGB arrays, so a video never sits in memory whole.
 Timestamps come from each decoded frame's presentation time (container metadata such as frame
-counts is often wrong, e.g. for WMV), rebased so the first decoded frame is at 0 s.
+counts is often wrong, e.g. for WMV), relative to the container's start time, the clock that the
+fetched audio track (``audio.wav``) shares.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class VideoInfo:
     codec: str = ""
     has_audio: bool = False
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, object]:
         return {"width": self.width, "height": self.height, "fps": self.fps,
                 "duration": self.duration, "codec": self.codec, "has_audio": self.has_audio}
 
@@ -114,7 +115,9 @@ def iter_frames(path: Path | str, stride: int = 1, start: int = 0, stop: int | N
         s = c.streams.video[0]
         s.thread_type = "AUTO"  # frame/slice threads inside FFmpeg; output order is unchanged
         rate = _rate(s)
-        t0: float | None = None
+        # The container's start is the common clock of video and audio (fetch writes the WAV on
+        # it), so t=0 s is the container start, not necessarily the first video frame.
+        t0 = container_start_s(c)
         last_t = -np.inf
         i = -1
         try:
@@ -144,6 +147,11 @@ def iter_frames(path: Path | str, stride: int = 1, start: int = 0, stop: int | N
             raise StageError(f"{p}: decodes no frame; the file is damaged or not a video")
     finally:
         c.close()
+
+
+def container_start_s(c: av.container.InputContainer) -> float | None:
+    """The container's start time (s), or None when it declares none."""
+    return float(c.start_time / av.time_base) if c.start_time is not None else None
 
 
 def _frame_time(frame: av.VideoFrame, index: int, rate: float) -> float:

@@ -1,0 +1,103 @@
+"""The metric definitions: RoboPianist's key-press precision/recall/F1 and note-onset F1.
+
+Every figure PANDORA reports about a performance (retarget reports, ``pandora eval``) comes from
+here, so the numbers mean the same thing everywhere.
+
+* :func:`robopianist_prf` is exactly ``robopianist/wrappers/evaluation.py``'s
+  ``MidiEvaluationWrapper._compute_key_press_metrics``: per control step, sklearn's binary
+  precision/recall/F1 of the 88 key activations against the step's goal keys with
+  ``zero_division=1``, then the mean over steps. (Vectorised here; the tests check it against
+  sklearn and against the wrapper on a real rollout.) Silent steps played silently score 1, so
+  this metric rewards silence.
+* :func:`onset_f1` scores notes instead of steps: a goal onset (a key turning on in the goal) is
+  hit when that key goes down within ``tolerance_steps`` of it; key-down onsets that hit no goal
+  onset are false positives. Silence scores 0 recall, so it is not rewarded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+NUM_KEYS = 88
+
+
+def _keys(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim != 2 or a.shape[1] < NUM_KEYS:
+        raise ValueError(f"expected (T, >=88) key arrays, got shape {a.shape}")
+    return a[:, :NUM_KEYS] > 0.5
+
+
+def robopianist_prf(key_states: np.ndarray, goals: np.ndarray) -> dict[str, float]:
+    """RoboPianist's per-step key-press precision/recall/F1, averaged over steps.
+
+    Args:
+        key_states: (T, 88) key activations after each step (bool or 0/1).
+        goals: (T, 88) or (T, 89) goal keys of each step (the sustain column is ignored).
+
+    Returns:
+        ``{"precision", "recall", "f1"}`` (floats in [0, 1]; 0 steps -> all 0.0).
+    """
+    pred, true = _keys(key_states), _keys(goals)
+    if len(pred) != len(true):
+        raise ValueError(f"key_states has {len(pred)} steps, goals {len(true)}")
+    if len(pred) == 0:
+        return {"precision": 0.0, "recall": 0.0, "f1": 0.0}
+    tp = (pred & true).sum(axis=1).astype(np.float64)
+    fp = (pred & ~true).sum(axis=1)
+    fn = (~pred & true).sum(axis=1)
+    # sklearn with zero_division=1: an undefined ratio (0/0) counts as 1.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(tp + fp > 0, tp / (tp + fp), 1.0)
+        recall = np.where(tp + fn > 0, tp / (tp + fn), 1.0)
+        f1 = np.where(2 * tp + fp + fn > 0, 2 * tp / (2 * tp + fp + fn), 1.0)
+    return {"precision": float(precision.mean()), "recall": float(recall.mean()),
+            "f1": float(f1.mean())}
+
+
+def _onsets(on: np.ndarray) -> np.ndarray:
+    """(n, 2) [step, key] where ``on`` switches from off to on (step 0 counts if on)."""
+    prev = np.zeros_like(on)
+    prev[1:] = on[:-1]
+    return np.argwhere(on & ~prev)
+
+
+def onset_f1(key_states: np.ndarray, goals: np.ndarray, tolerance_steps: int = 1) -> dict:
+    """Note-onset precision/recall/F1 with a timing tolerance.
+
+    Args:
+        key_states: (T, 88) key activations after each step.
+        goals: (T, 88) or (T, 89) goal keys per step. A re-struck note has a one-step gap in
+            RoboPianist's goals, so each note is one onset.
+        tolerance_steps: a key-down counts for a goal onset within +-this many steps.
+
+    Returns:
+        ``{"precision", "recall", "f1", "tp", "fp", "fn", "n_goal"}``. With no goal onsets and
+        no key-downs all three scores are 1.0; silence against any goal onset scores recall 0.
+    """
+    pred, true = _keys(key_states), _keys(goals)
+    if len(pred) != len(true):
+        raise ValueError(f"key_states has {len(pred)} steps, goals {len(true)}")
+    goal_on, key_on = _onsets(true), _onsets(pred)
+    tp = 0
+    used = np.zeros(len(key_on), dtype=bool)
+    for key in np.unique(goal_on[:, 1]) if len(goal_on) else []:
+        g_steps = goal_on[goal_on[:, 1] == key, 0]
+        k_idx = np.nonzero(key_on[:, 1] == key)[0]
+        # Greedy in time order: each goal onset takes the earliest unused key-down in reach;
+        # both lists are sorted, so this is the maximum matching for interval tolerances.
+        j = 0
+        for s in g_steps:
+            while j < len(k_idx) and key_on[k_idx[j], 0] < s - tolerance_steps:
+                j += 1
+            if j < len(k_idx) and key_on[k_idx[j], 0] <= s + tolerance_steps:
+                used[k_idx[j]] = True
+                tp += 1
+                j += 1
+    fp = int(len(key_on) - used.sum())
+    fn = int(len(goal_on) - tp)
+    precision = tp / (tp + fp) if tp + fp else 1.0
+    recall = tp / (tp + fn) if tp + fn else 1.0
+    f1 = 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) else 1.0
+    return {"precision": float(precision), "recall": float(recall), "f1": float(f1),
+            "tp": int(tp), "fp": fp, "fn": fn, "n_goal": int(len(goal_on))}

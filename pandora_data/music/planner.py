@@ -1,0 +1,516 @@
+"""MIDI-only demonstrations: an ergonomic fingering planner and synthetic 3D fingertip trajectories.
+
+For a song with no video (or for the frames a video cannot explain) this plans, from the notes alone:
+
+1. which hand plays each note: a Viterbi pass over the chords (notes starting in the same control
+   step), each state a split of the chord's pitch-sorted notes between the hands, costed by hand
+   capacity (5 fingers), hand span, hand travel, hands crossing and a weak register prior;
+2. which finger: per hand a Viterbi pass whose states are order-preserving finger combinations for
+   the chord, costed by stretch between neighbouring fingers, thumb/little on black keys, hand
+   travel speed, reusing a finger that still holds a key, and crossing a held finger. This is a
+   dynamic-programming relative of RP1M's optimal-transport fingering (which matches fingers to
+   keys by travel distance), with hand-shape terms added so that the trajectories below stay
+   anatomically ordered;
+3. fingertip positions in the piano frame (m), per control step: each hand follows a sequence of
+   hand shapes (pressed fingers on their keys, the others spread ~2.2 cm apart and ordered
+   thumb->little along +y for the right hand and -y for the left), moving with a minimum-jerk
+   profile between chords; a pressing finger sits on its key's press point at the key top for every
+   step the goal holds the key, and lifts to a hover height between notes, with cosine ramps.
+
+Everything is computed on the control-step grid of the goal roll (:mod:`pandora_data.music.goals`),
+so "pressing" means exactly "the goal holds this key at this step".
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from pandora_data.music.goals import current_goal, note_steps
+from pandora_data.music.midi import MidiSong
+from pandora_data.piano import LOWEST_PITCH, NUM_KEYS, geometry
+from pandora_data.schema import CONTROL_TIMESTEP_S, NUM_FINGERS
+
+FINGERS_PER_HAND = 5
+RIGHT, LEFT = 0, 1
+FINGER_SPACING_M = 0.022  # natural lateral distance between neighbouring fingertips
+MIN_SPACING_M = 0.012  # fingertips closer than this would overlap
+HOVER_ABOVE_BLACK_M = 0.015  # fingers rest this far above the black-key tops
+_MAX_HAND_SPAN_M = 0.22  # thumb-to-little stretch of a large adult hand
+_MAX_PAIR_SPAN_M = 0.045  # per finger step between non-thumb fingers
+_THUMB_EXTRA_SPAN_M = 0.04  # the thumb opens wider than the other fingers
+_RAMP_STEPS = 2  # descent/lift ramps (control steps) when the notes leave room
+_MIDDLE_C_KEY = 39
+_RIGHT_HOME_KEY = 51  # C5: where an idle right hand waits
+_LEFT_HOME_KEY = 27  # C3
+_HELD_EPS_S = 1e-6
+
+# Hand assignment costs.
+_W_CAPACITY = 100.0  # per note above five in one hand
+_W_SPAN = 20.0  # per 2 cm above the maximum span
+_W_REGISTER = 0.3  # per 10 cm on the "wrong" side of middle C
+_W_HAND_MOVE = 1.0  # per 10 cm of hand-centre travel
+_W_HANDS_CROSS = 5.0  # left hand centre right of the right hand's
+_W_HELD_CROSS = 10.0  # a new note of one hand on the other side of a key the other hand holds
+
+# Finger assignment costs.
+_W_STRETCH = 0.5  # per (finger-spacing deviation / spacing)^2 between neighbouring fingers
+_W_CRAMP = 10.0  # neighbouring fingertips closer than MIN_SPACING_M
+_W_OVERSPAN = 50.0  # pair distance beyond what the hand can open
+_W_THUMB_BLACK = 1.0
+_W_LITTLE_BLACK = 0.5
+_FINGER_PRIOR = (0.0, 0.0, 0.0, 0.1, 0.3)  # ring and little fingers are weaker
+_W_FINGER_MOVE = 0.5  # per finger spacing of hand-origin travel
+_W_SPEED = 2.0  # per m/s of hand travel above _COMFORT_SPEED
+_COMFORT_SPEED_M_S = 1.0
+_W_HELD_REUSE = 100.0  # the finger is still holding another key
+_W_QUICK_REUSE = 1.0  # the same finger on another key within _QUICK_S
+_QUICK_S = 0.3
+_W_HELD_ORDER = 20.0  # a new finger on the wrong side of a held finger
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned demonstration of a song.
+
+    Attributes:
+        finger: (n,) int64 finger per note (0-4 right thumb->little, 5-9 left thumb->little).
+        hand: (n,) int64 per note, 0 right, 1 left.
+        fingertips: (T, 10, 3) float32 fingertip targets, piano frame (m).
+        fingering: (T, 10) float32, 1 where the finger presses a key the goal holds at this step.
+        key_of_finger: (T, 10) int64 key index 0..87 the finger presses, -1 if none.
+        run: (n, 2) int64 per note, the steps [start, end) the goal holds its key (start == end
+            if the note never shows in the goal).
+        dt: control timestep (s).
+        cost: total DP cost (lower is more comfortable).
+    """
+
+    finger: np.ndarray
+    hand: np.ndarray
+    fingertips: np.ndarray
+    fingering: np.ndarray
+    key_of_finger: np.ndarray
+    run: np.ndarray
+    dt: float
+    cost: float
+
+
+# -- goal runs ---------------------------------------------------------------------------------
+def press_runs(song: MidiSong, dt: float = CONTROL_TIMESTEP_S,
+               goal: np.ndarray | None = None) -> np.ndarray:
+    """(n, 2) per note, the steps [start, end) during which the goal roll holds its key.
+
+    A run of the goal that begins at step a belongs to the note starting at step a, or, after a
+    one-step release gap, at a - 1.
+    """
+    goal = current_goal(song, dt) if goal is None else goal
+    sf, _ = note_steps(song, dt)
+    keys = song.pitch - LOWEST_PITCH
+    out = np.repeat(sf[:, None], 2, axis=1)
+    for k in np.unique(keys):
+        col = np.concatenate([[0], goal[:, k] > 0, [0]]).astype(np.int8)
+        d = np.diff(col)
+        starts, ends = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+        idx = np.nonzero(keys == k)[0]
+        taken: set[int] = set()
+        for a, b in zip(starts, ends, strict=True):
+            for lag in (0, 1):
+                cand = [i for i in idx if sf[i] == a - lag and i not in taken]
+                if cand:
+                    i = cand[0]
+                    out[i] = (a, b)
+                    taken.add(i)
+                    break
+    return out
+
+
+def chords_of(steps: np.ndarray, order_key: np.ndarray) -> list[np.ndarray]:
+    """Groups note indices by start step; each group sorted by ``order_key`` (e.g. key y)."""
+    groups: list[np.ndarray] = []
+    for s in np.unique(steps):
+        idx = np.nonzero(steps == s)[0]
+        groups.append(idx[np.argsort(order_key[idx], kind="stable")])
+    return groups
+
+
+# -- hand assignment ---------------------------------------------------------------------------
+def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
+                 ) -> tuple[np.ndarray, float]:
+    """Hand per note (0 right, 1 left) by Viterbi over chord splits; returns (hand, cost).
+
+    Args:
+        key_y: per note, the key's y (m).
+        steps: per note, its start step; hold_end: the step its key is released (exclusive).
+    """
+    y_mid = geometry().center[_MIDDLE_C_KEY, 1]
+    chords = chords_of(steps, key_y)
+    onset, offset = steps.astype(np.float64), hold_end.astype(np.float64)
+    # Per state: (cost, left_centre, right_centre, held [(offset, y, hand)], back-pointer).
+    prev: list[tuple[float, float | None, float | None, list, int]] = [(0.0, None, None, [], -1)]
+    back: list[list[int]] = []
+    splits_per_chord: list[int] = []
+    for c in chords:
+        m = len(c)
+        t0 = float(onset[c[0]])
+        ys = key_y[c]
+        cur: list[tuple[float, float | None, float | None, list, int]] = []
+        bp: list[int] = []
+        for s in range(m + 1):
+            left_y, right_y = ys[:s], ys[s:]
+            base = 0.0
+            base += _W_REGISTER * (np.clip(left_y - y_mid, 0, None).sum()
+                                   + np.clip(y_mid - right_y, 0, None).sum()) / 0.1
+            for hy in (left_y, right_y):
+                if len(hy) > 1:
+                    base += _W_SPAN * max(0.0, float(np.ptp(hy)) - _MAX_HAND_SPAN_M) / 0.02
+            best, best_j = np.inf, -1
+            best_mem = None
+            for j, (pc, plc, prc, held, _) in enumerate(prev):
+                held_now = [h for h in held if h[0] > t0 + _HELD_EPS_S]
+                n_left = s + sum(1 for h in held_now if h[2] == LEFT)
+                n_right = (m - s) + sum(1 for h in held_now if h[2] == RIGHT)
+                cost = pc + base
+                cost += _W_CAPACITY * (max(0, n_left - 5) + max(0, n_right - 5))
+                lc = float(left_y.mean()) if s else plc
+                rc = float(right_y.mean()) if m - s else prc
+                if s and plc is not None:
+                    cost += _W_HAND_MOVE * abs(lc - plc) / 0.1
+                if m - s and prc is not None:
+                    cost += _W_HAND_MOVE * abs(rc - prc) / 0.1
+                if lc is not None and rc is not None and lc > rc:
+                    cost += _W_HANDS_CROSS
+                for hoff, hy, hh in held_now:
+                    if hh == LEFT and len(right_y) and right_y.min() < hy:
+                        cost += _W_HELD_CROSS
+                    if hh == RIGHT and len(left_y) and left_y.max() > hy:
+                        cost += _W_HELD_CROSS
+                if cost < best:
+                    best, best_j = cost, j
+                    new_held = held_now + [(float(offset[i]), float(key_y[i]),
+                                            LEFT if k < s else RIGHT) for k, i in enumerate(c)]
+                    best_mem = (lc, rc, new_held)
+            cur.append((best, best_mem[0], best_mem[1], best_mem[2], best_j))
+            bp.append(best_j)
+        back.append(bp)
+        splits_per_chord.append(m)
+        prev = cur
+    hand = np.zeros(len(key_y), dtype=np.int64)
+    s_idx = int(np.argmin([p[0] for p in prev]))
+    total = float(prev[s_idx][0])
+    for ci in range(len(chords) - 1, -1, -1):
+        c = chords[ci]
+        hand[c[:s_idx]] = LEFT
+        hand[c[s_idx:]] = RIGHT
+        s_idx = back[ci][s_idx]
+    return hand, total
+
+
+# -- finger assignment -------------------------------------------------------------------------
+def _pair_span(j1: int, j2: int) -> float:
+    return _MAX_PAIR_SPAN_M * (j2 - j1) + (_THUMB_EXTRA_SPAN_M if j1 == 0 else 0.0)
+
+
+def _shape_cost(combo: tuple[int, ...], u: np.ndarray, black: np.ndarray) -> float:
+    cost = sum(_FINGER_PRIOR[j] for j in combo)
+    for (j1, u1), (j2, u2) in itertools.pairwise(zip(combo, u, strict=True)):
+        dj, du = j2 - j1, u2 - u1
+        cost += _W_STRETCH * ((du - dj * FINGER_SPACING_M) / FINGER_SPACING_M) ** 2
+        if du < dj * MIN_SPACING_M:
+            cost += _W_CRAMP * (dj * MIN_SPACING_M - du) / MIN_SPACING_M + _W_CRAMP
+        if du > _pair_span(j1, j2):
+            cost += _W_OVERSPAN * (1.0 + (du - _pair_span(j1, j2)) / FINGER_SPACING_M)
+    for j, b in zip(combo, black, strict=True):
+        if b and j == 0:
+            cost += _W_THUMB_BLACK
+        if b and j == FINGERS_PER_HAND - 1:
+            cost += _W_LITTLE_BLACK
+    return cost
+
+
+def _combos(m: int) -> list[tuple[int, ...]]:
+    if m <= FINGERS_PER_HAND:
+        return list(itertools.combinations(range(FINGERS_PER_HAND), m))
+    # More notes than fingers: the extra notes share the little finger (reported as a cost).
+    return [tuple(range(FINGERS_PER_HAND)) + (FINGERS_PER_HAND - 1,) * (m - FINGERS_PER_HAND)]
+
+
+def assign_fingers_hand(u: np.ndarray, black: np.ndarray, onset: np.ndarray, offset: np.ndarray,
+                        chords: list[np.ndarray], dt: float = 1.0) -> tuple[dict[int, int], float]:
+    """Local finger (0 thumb .. 4 little) per note of one hand, by Viterbi over its chords.
+
+    Args:
+        u: per note, key position along the hand's thumb->little direction (m).
+        black: per note, whether the key is black.
+        onset, offset: per note, the step its key goes down and the step it is released
+            (exclusive), so that "still held" means exactly what the goal roll says.
+        chords: note indices per chord, each sorted by ascending ``u``.
+        dt: seconds per step (for travel speeds).
+    """
+    out: dict[int, int] = {}
+    if not chords:
+        return out
+    states_per_chord = [_combos(len(c)) for c in chords]
+    emis = [np.array([_shape_cost(cb, u[c], black[c]) for cb in cbs])
+            for c, cbs in zip(chords, states_per_chord, strict=True)]
+    origin = [np.array([float(np.mean(u[c] - np.array(cb) * FINGER_SPACING_M)) for cb in cbs])
+              for c, cbs in zip(chords, states_per_chord, strict=True)]
+    acc = emis[0].copy()
+    # Per state, the keys its best path still holds: {finger: (offset_s, u)}.
+    mem = [{j: (float(offset[n]), float(u[n])) for j, n in zip(cb, chords[0], strict=True)}
+           for cb in states_per_chord[0]]
+    back: list[np.ndarray] = []
+    for ci in range(1, len(chords)):
+        pc, c = chords[ci - 1], chords[ci]
+        t_new = float(onset[c[0]])
+        gap = max((t_new - float(onset[pc[0]])) * dt, 1e-3)
+        n_prev, n_cur = len(states_per_chord[ci - 1]), len(states_per_chord[ci])
+        trans = np.zeros((n_prev, n_cur))
+        dor = np.abs(origin[ci][None, :] - origin[ci - 1][:, None])
+        trans += _W_FINGER_MOVE * dor / FINGER_SPACING_M
+        trans += _W_SPEED * np.clip(dor / gap - _COMFORT_SPEED_M_S, 0, None)
+        quick = gap < _QUICK_S
+        for a, pcb in enumerate(states_per_chord[ci - 1]):
+            held = {j: v for j, v in mem[a].items() if v[0] > t_new + _HELD_EPS_S}
+            for b, ccb in enumerate(states_per_chord[ci]):
+                extra = 0.0
+                for cj, cn in zip(ccb, c, strict=True):
+                    for hj, (_, hu) in held.items():
+                        if hj == cj and hu != u[cn]:
+                            extra += _W_HELD_REUSE
+                        elif hj != cj and (cj - hj) * (u[cn] - hu) <= 0:
+                            extra += _W_HELD_ORDER
+                    if quick and cj in pcb and cj not in held:
+                        pn = pc[pcb.index(cj)]
+                        if u[pn] != u[cn]:
+                            extra += _W_QUICK_REUSE * (1.0 - gap / _QUICK_S)
+                trans[a, b] += extra
+        tot = acc[:, None] + trans
+        bp = np.argmin(tot, axis=0)
+        acc = tot[bp, np.arange(n_cur)] + emis[ci]
+        new_mem = []
+        for b, ccb in enumerate(states_per_chord[ci]):
+            m = {j: v for j, v in mem[bp[b]].items() if v[0] > t_new + _HELD_EPS_S}
+            m.update({j: (float(offset[n]), float(u[n])) for j, n in zip(ccb, c, strict=True)})
+            new_mem.append(m)
+        mem = new_mem
+        back.append(bp)
+    s = int(np.argmin(acc))
+    total = float(acc[s])
+    for ci in range(len(chords) - 1, -1, -1):
+        for j, n in zip(states_per_chord[ci][s], chords[ci], strict=True):
+            out[int(n)] = int(j)
+        if ci > 0:
+            s = int(back[ci - 1][s])
+    return out, total
+
+
+# -- trajectories ------------------------------------------------------------------------------
+def hover_z() -> float:
+    g = geometry()
+    return float(g.top_z[g.is_black].max() + HOVER_ABOVE_BLACK_M)
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10 - 15 * s + 6 * s ** 2)
+
+
+def _shape(fixed: dict[int, float], rest_u: float) -> np.ndarray:
+    """(5,) fingertip u (thumb->little) with ``fixed`` fingers in place, the others interpolated
+    between them (or spread at the natural spacing beyond), then made strictly ordered."""
+    u = np.zeros(FINGERS_PER_HAND)
+    if not fixed:
+        return rest_u + np.arange(FINGERS_PER_HAND) * FINGER_SPACING_M
+    js = sorted(fixed)
+    for j in range(FINGERS_PER_HAND):
+        if j in fixed:
+            u[j] = fixed[j]
+        elif j < js[0]:
+            u[j] = fixed[js[0]] - (js[0] - j) * FINGER_SPACING_M
+        elif j > js[-1]:
+            u[j] = fixed[js[-1]] + (j - js[-1]) * FINGER_SPACING_M
+        else:
+            lo = max(k for k in js if k < j)
+            hi = min(k for k in js if k > j)
+            u[j] = fixed[lo] + (fixed[hi] - fixed[lo]) * (j - lo) / (hi - lo)
+    for j in range(1, FINGERS_PER_HAND):
+        u[j] = max(u[j], u[j - 1] + MIN_SPACING_M)
+    return u
+
+
+def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int,
+               dt: float = CONTROL_TIMESTEP_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fingertip targets for a fingering: (fingertips (T,10,3), fingering (T,10), key (T,10))."""
+    g = geometry()
+    keys = song.pitch - LOWEST_PITCH
+    press = np.array([g.press_point(k) for k in range(NUM_KEYS)])
+    zh = hover_z()
+    tips = np.zeros((n_steps, NUM_FINGERS, 3))
+    fingering = np.zeros((n_steps, NUM_FINGERS), dtype=np.float32)
+    key_of = np.full((n_steps, NUM_FINGERS), -1, dtype=np.int64)
+    steps = np.arange(n_steps, dtype=np.float64)
+    for hand in (RIGHT, LEFT):
+        d = 1.0 if hand == RIGHT else -1.0  # u = d * y grows thumb -> little
+        base_f = hand * FINGERS_PER_HAND
+        sel = np.nonzero((finger >= base_f) & (finger < base_f + FINGERS_PER_HAND)
+                         & (run[:, 1] > run[:, 0]))[0]
+        home = _RIGHT_HOME_KEY if hand == RIGHT else _LEFT_HOME_KEY
+        rest_u = d * g.center[home, 1]
+        # Keyframes: one per distinct run start of this hand.
+        starts = np.unique(run[sel, 0]) if len(sel) else np.array([0])
+        shapes_u, shapes_x, t_from, t_to = [], [], [], []
+        prev_u = None
+        for ki, s in enumerate(starts):
+            now = sel[(run[sel, 0] <= s) & (run[sel, 1] > s)]  # pressing at step s (incl. held)
+            fixed_u: dict[int, float] = {}
+            fixed_x: list[float] = []
+            for n in now[np.argsort(run[now, 0])]:  # newest press wins a shared finger
+                fixed_u[int(finger[n]) - base_f] = d * press[keys[n], 1]
+                fixed_x.append(press[keys[n], 0])
+            rest = prev_u[0] if prev_u is not None else rest_u
+            u = _shape(fixed_u, rest)
+            x = np.full(FINGERS_PER_HAND, float(np.mean(fixed_x)) if fixed_x else press[home, 0])
+            for n in now:
+                x[int(finger[n]) - base_f] = press[keys[n], 0]
+            shapes_u.append(u)
+            shapes_x.append(x)
+            prev_u = u
+            if ki + 1 < len(starts):
+                nxt = starts[ki + 1]
+                # Move once the fingers that do not carry over have released (or mid-way).
+                leaving = now[run[now, 1] <= nxt]
+                rel = float(run[leaving, 1].max() - 1) if len(leaving) else float(s)
+                t0 = float(np.clip(rel, s, nxt - 1))
+                t0 = min(t0, s + 0.5 * (nxt - s))
+                t_from.append(t0)
+                t_to.append(float(nxt))
+        hu = np.repeat(shapes_u[0][None], n_steps, axis=0)
+        hx = np.repeat(shapes_x[0][None], n_steps, axis=0)
+        for ki in range(len(t_from)):
+            a, b = t_from[ki], t_to[ki]
+            s = _min_jerk((steps - a) / max(b - a, 1e-9))[:, None]
+            m = steps >= a
+            hu[m] = ((1 - s) * shapes_u[ki] + s * shapes_u[ki + 1])[m]
+            hx[m] = ((1 - s) * shapes_x[ki] + s * shapes_x[ki + 1])[m]
+        # Per finger: press weights with cosine ramps that leave each gap's middle fully lifted.
+        pinned = np.zeros((n_steps, FINGERS_PER_HAND), dtype=bool)
+        for j in range(FINGERS_PER_HAND):
+            f = base_f + j
+            mine = sel[finger[sel] == f]
+            mine = mine[np.argsort(run[mine, 0], kind="stable")]
+            w = np.zeros(n_steps)
+            tx, ty, tz = hx[:, j].copy(), d * hu[:, j], np.full(n_steps, zh)
+            px, py, pz = tx.copy(), ty.copy(), tz.copy()
+            for q, n in enumerate(mine):
+                a, b = int(run[n, 0]), int(run[n, 1])
+                k = int(keys[n])
+                gap_before = a - (int(run[mine[q - 1], 1]) if q > 0 else -10 ** 6)
+                gap_after = (int(run[mine[q + 1], 0]) if q + 1 < len(mine) else 10 ** 6) - b
+                n_in = min(_RAMP_STEPS, (gap_before - 1) // 2)
+                n_out = min(_RAMP_STEPS, (gap_after - 1) // 2)
+                w[a:b] = 1.0
+                px[a:b], py[a:b], pz[a:b] = press[k, 0], press[k, 1], press[k, 2]
+                fingering[a:b, f] = 1.0
+                key_of[a:b, f] = k
+                for dd in range(1, n_in + 1):
+                    i = a - dd
+                    if 0 <= i < n_steps and w[i] < 1.0:
+                        w[i] = 0.5 * (1 + np.cos(np.pi * dd / (n_in + 1)))
+                        px[i], py[i], pz[i] = press[k]
+                for dd in range(n_out):
+                    i = b + dd
+                    if 0 <= i < n_steps:
+                        w[i] = 0.5 * (1 + np.cos(np.pi * (dd + 1) / (n_out + 1)))
+                        px[i], py[i], pz[i] = press[k]
+            tips[:, f, 0] = (1 - w) * tx + w * px
+            tips[:, f, 1] = (1 - w) * ty + w * py
+            tips[:, f, 2] = (1 - w) * tz + w * pz
+            pinned[:, j] = w >= 1.0
+        sl = slice(base_f, base_f + FINGERS_PER_HAND)
+        tips[:, sl, 1] = d * _order(d * tips[:, sl, 1], pinned)
+    return tips.astype(np.float32), fingering, key_of
+
+
+def _order(u: np.ndarray, pinned: np.ndarray) -> np.ndarray:
+    """Pushes unpinned fingertips (T, 5) so that u grows thumb -> little by >= MIN_SPACING_M.
+
+    Pinned fingers (pressing a key) never move; a lifting finger between two others is clamped
+    into the room they leave (or centred when there is none), so hands never look crossed.
+    """
+    out = u.copy()
+    g = MIN_SPACING_M
+    for t in range(len(u)):
+        row, pin = out[t], pinned[t]
+        js = np.nonzero(pin)[0]
+        lo_b = np.full(FINGERS_PER_HAND, -np.inf)
+        hi_b = np.full(FINGERS_PER_HAND, np.inf)
+        for p in js:
+            for j in range(FINGERS_PER_HAND):
+                if j > p:
+                    lo_b[j] = max(lo_b[j], row[p] + (j - p) * g)
+                elif j < p:
+                    hi_b[j] = min(hi_b[j], row[p] - (p - j) * g)
+        for j in range(FINGERS_PER_HAND):
+            if pin[j]:
+                continue
+            if lo_b[j] > hi_b[j]:
+                row[j] = 0.5 * (lo_b[j] + hi_b[j])
+            else:
+                row[j] = np.clip(row[j], lo_b[j], hi_b[j])
+        for j in range(1, FINGERS_PER_HAND):  # free neighbours among themselves
+            if not pin[j] and row[j] < row[j - 1] + g:
+                row[j] = min(row[j - 1] + g, hi_b[j]) if np.isfinite(hi_b[j]) else row[j - 1] + g
+        for j in range(FINGERS_PER_HAND - 2, -1, -1):
+            if not pin[j] and row[j] > row[j + 1] - g:
+                row[j] = max(row[j + 1] - g, lo_b[j]) if np.isfinite(lo_b[j]) else row[j + 1] - g
+    return out
+
+
+def plan(song: MidiSong, dt: float = CONTROL_TIMESTEP_S, fingers: np.ndarray | None = None
+         ) -> Plan:
+    """Plans a fingering (unless ``fingers`` is given) and synthesizes fingertip trajectories.
+
+    Args:
+        song: the song in episode time (its goal roll defines the steps).
+        dt: control timestep (s).
+        fingers: optional (n,) fingers per note to use as is (e.g. from video); -1 entries are
+            planned.
+
+    Returns:
+        A :class:`Plan` with T = the goal roll's length.
+    """
+    g = geometry()
+    goal = current_goal(song, dt)
+    n_steps = len(goal)
+    run = press_runs(song, dt, goal)
+    keys = song.pitch - LOWEST_PITCH
+    key_y = g.center[keys, 1]
+    black = g.is_black[keys]
+    sf, _ = note_steps(song, dt)
+    finger = np.full(song.n_notes, -1, dtype=np.int64)
+    if fingers is not None:
+        finger[:] = fingers
+    todo = finger < 0
+    cost = 0.0
+    if todo.any():
+        hand, c_h = assign_hands(key_y, sf, run[:, 1])
+        known = ~todo
+        hand[known] = finger[known] // FINGERS_PER_HAND
+        cost += c_h
+        for h in (RIGHT, LEFT):
+            d = 1.0 if h == RIGHT else -1.0
+            u = d * key_y
+            idx = np.nonzero(hand == h)[0]
+            chords = chords_of(sf[idx], u[idx])
+            chords = [idx[c] for c in chords]
+            local, c_f = assign_fingers_hand(u, black, sf, run[:, 1], chords, dt)
+            cost += c_f
+            for n, j in local.items():
+                if todo[n]:
+                    finger[n] = h * FINGERS_PER_HAND + j
+    hand = finger // FINGERS_PER_HAND
+    tips, fingering, key_of = synthesize(song, finger, run, n_steps, dt)
+    return Plan(finger=finger, hand=hand, fingertips=tips, fingering=fingering,
+                key_of_finger=key_of, run=run, dt=dt, cost=cost)

@@ -1,0 +1,332 @@
+"""Inverse kinematics of the two Shadow Hands onto fingertip targets (mink + daqp).
+
+Two parts:
+
+* :func:`robot_targets` maps human fingertip targets (piano frame, m) to robot fingertip targets:
+  each hand is scaled about its wrist proxy, fingers that play a key are put exactly on that key's
+  press point at ``press_depth_m`` below its top, and the other fingers are kept ``clearance_m``
+  above the keys.
+* :class:`HandsIK` solves differential IK per control step with mink: a position-only
+  :class:`mink.FrameTask` per fingertip site (10), a posture task, a task tying each tendon-coupled
+  J1 to its J2 (the physics drives J1 + J2 with one tendon, so the IK keeps them equal), joint
+  (configuration) and velocity limits, and a hand-separation limit that keeps the right forearm at
+  least ``min_hand_gap_m`` to the right of the left one so the hands do not collide. Each step
+  warm-starts from the previous step's solution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mink
+import mujoco
+import numpy as np
+
+from pandora_data.piano import geometry
+from pandora_data.robot.scene import COUPLED_JOINTS, HAND_PREFIXES, HandsScene, hands_scene
+
+NUM_FINGERS = 10
+FINGERS_PER_HAND = 5
+_SOLVER = "daqp"
+_DT_S = 0.05  # one control step (schema.CONTROL_TIMESTEP_S); velocity limits act per step
+_DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
+_DEFAULT_CLEARANCE_M = 0.015
+_DEFAULT_MIN_HAND_GAP_M = 0.12  # forearm-to-forearm y distance; the palms are ~9 cm wide
+_DEFAULT_MAX_ITERS = 12
+_DEFAULT_TOL_M = 5e-4  # stop iterating once every active fingertip is within 0.5 mm
+_STALL_M = 5e-5  # stop iterating when the worst error improves less than this per iteration
+_POSTURE_COST = 1e-3
+_FOREARM_POSTURE_COST = 0.3
+_COUPLING_COST = 1.0
+_FRAME_LM_DAMPING = 1e-4
+_QP_DAMPING = 1e-6
+_HINGE_MAX_VEL = 30.0  # rad/s: a finger can swing ~1.5 rad in one 50 ms step
+_SLIDE_MAX_VEL = 4.0  # m/s: forearm jumps of an octave (0.16 m) within one step
+_CURLED_JOINTS = ("FFJ3", "FFJ2", "FFJ1", "MFJ3", "MFJ2", "MFJ1", "RFJ3", "RFJ2", "RFJ1", "LFJ3",
+                  "LFJ2", "LFJ1")
+_REST_CURL = 0.25  # share of each flexion joint's range in the rest pose
+_BLACK_KEY_X_BAND = (-0.075, 0.015)  # piano-frame x range covered by black keys (m)
+
+
+@dataclass(frozen=True)
+class IKOptions:
+    """Retargeting knobs.
+
+    Attributes:
+        press_depth_m: how far below the key top a playing fingertip is aimed (m).
+        clearance_m: minimum height of non-playing fingertips above the keys under them (m).
+        hand_scale: robot/human hand size ratio; fingertips are scaled about the wrist proxy.
+        min_hand_gap_m: minimum y distance from the left to the right forearm (m).
+        max_iters: IK iterations per control step at most.
+        tol_m: per-fingertip error at which iterating stops (m).
+    """
+
+    press_depth_m: float = _DEFAULT_PRESS_DEPTH_M
+    clearance_m: float = _DEFAULT_CLEARANCE_M
+    hand_scale: float = 1.0
+    min_hand_gap_m: float = _DEFAULT_MIN_HAND_GAP_M
+    max_iters: int = _DEFAULT_MAX_ITERS
+    tol_m: float = _DEFAULT_TOL_M
+
+
+def robot_targets(
+    fingertips: np.ndarray,
+    key_of_finger: np.ndarray,
+    press_depth_m: float | np.ndarray = _DEFAULT_PRESS_DEPTH_M,
+    clearance_m: float = _DEFAULT_CLEARANCE_M,
+    hand_scale: float = 1.0,
+) -> np.ndarray:
+    """Maps human fingertip targets to robot fingertip targets.
+
+    Args:
+        fingertips: (T, 10, 3) human fingertips, piano frame (m); NaN where unknown.
+        key_of_finger: (T, 10) key index 0..87 each finger plays, -1 if none.
+        press_depth_m: depth below the key top for playing fingers (m); scalar or (T, 10).
+        clearance_m: non-playing fingertips stay at least this far above the keys (m).
+        hand_scale: robot/human size ratio, applied about each hand's wrist proxy (the mean of
+            its known fingertips: trajectories carry no wrist, and the centroid moves with it).
+
+    Returns:
+        (T, 10, 3) targets (m); NaN rows stay NaN (no target for that finger).
+    """
+    tips = np.array(fingertips, dtype=np.float64, copy=True)
+    keys = np.asarray(key_of_finger)
+    t = len(tips)
+    if hand_scale != 1.0:
+        for h in range(2):
+            sl = slice(h * FINGERS_PER_HAND, (h + 1) * FINGERS_PER_HAND)
+            with np.errstate(invalid="ignore"):
+                centre = np.nanmean(tips[:, sl], axis=1, keepdims=True)
+            tips[:, sl] = centre + hand_scale * (tips[:, sl] - centre)
+    g = geometry()
+    # Non-playing fingers: above the tallest key top they hover over, plus the clearance.
+    in_black_band = (tips[..., 0] >= _BLACK_KEY_X_BAND[0]) & (tips[..., 0] <= _BLACK_KEY_X_BAND[1])
+    white_top = float(g.top_z[~g.is_black].max())
+    black_top = float(g.top_z[g.is_black].max())
+    floor = np.where(in_black_band, black_top, white_top) + clearance_m
+    with np.errstate(invalid="ignore"):
+        tips[..., 2] = np.where(tips[..., 2] < floor, floor, tips[..., 2])
+    playing = keys >= 0
+    if playing.any():
+        depth = np.broadcast_to(np.asarray(press_depth_m, dtype=np.float64), (t, NUM_FINGERS))
+        k = keys[playing]
+        press = np.stack([g.press_point(int(i)) for i in range(len(g.top_z))])
+        tips[playing] = press[k]
+        tips[playing, 2] = g.top_z[k] - depth[playing]
+    return tips
+
+
+class _CouplingTask(mink.Task):
+    """Soft equality q[J1] = q[J2] for each tendon-coupled finger joint pair."""
+
+    def __init__(self, model: mujoco.MjModel, pairs: list[tuple[int, int]], cost: float):
+        super().__init__(cost=np.full(len(pairs), cost))
+        self._jac = np.zeros((len(pairs), model.nv))
+        self._qa = np.array([a for a, _ in pairs])
+        self._qb = np.array([b for _, b in pairs])
+        for i, (a, b) in enumerate(pairs):
+            self._jac[i, model.jnt_dofadr[a]] = 1.0
+            self._jac[i, model.jnt_dofadr[b]] = -1.0
+        self._qadr_a = model.jnt_qposadr[self._qa]
+        self._qadr_b = model.jnt_qposadr[self._qb]
+
+    def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
+        q = configuration.q
+        return q[self._qadr_a] - q[self._qadr_b]
+
+    def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
+        return self._jac
+
+
+class HandSeparationLimit(mink.Limit):
+    """Keeps ``y(right forearm) - y(left forearm) >= min_gap`` (linear in the two forearm_tx).
+
+    The forearm_tx slides are along piano-frame y, so the constraint is exact, not linearised.
+    """
+
+    def __init__(self, scene: HandsScene, min_gap_m: float):
+        nv = scene.model.nv
+        jr, jl = (int(np.nonzero(scene.model.jnt_qposadr == a)[0][0]) for a in scene.tx_qpos)
+        self._g = np.zeros((1, nv))
+        self._g[0, scene.model.jnt_dofadr[jr]] = -scene.tx_axis_y[0]
+        self._g[0, scene.model.jnt_dofadr[jl]] = scene.tx_axis_y[1]
+        self._scene = scene
+        self._min_gap = min_gap_m
+
+    def gap(self, q: np.ndarray) -> float:
+        s = self._scene
+        y = s.root_y + s.tx_axis_y * q[s.tx_qpos]
+        return float(y[0] - y[1])
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float
+                                ) -> mink.limits.Constraint:
+        del dt  # positions, not velocities
+        # Never ask for more than the current gap can give (keeps the QP feasible).
+        slack = max(self.gap(configuration.q) - self._min_gap, 0.0)
+        return mink.limits.Constraint(G=self._g, h=np.array([slack]))
+
+
+@dataclass
+class IKResult:
+    """IK over a trajectory.
+
+    Attributes:
+        qpos: (T, nq) hands-model joint positions (model qpos order).
+        achieved: (T, 10, 3) fingertip positions of the IK solution (m).
+        error: (T, 10) distance achieved-target (m); NaN where the finger had no target.
+        iterations: (T,) IK iterations used per step.
+    """
+
+    qpos: np.ndarray
+    achieved: np.ndarray
+    error: np.ndarray
+    iterations: np.ndarray
+
+
+class HandsIK:
+    """Warm-started differential IK for both hands (one instance per worker; not thread-safe)."""
+
+    def __init__(self, options: IKOptions | None = None, scene: HandsScene | None = None):
+        self.options = options or IKOptions()
+        self.scene = scene or hands_scene()
+        model = self.scene.model
+        self.configuration = mink.Configuration(model)
+        self.site_ids = np.array([self.scene.site_id(s) for s in self.scene.fingertip_sites])
+        self.frame_tasks = [
+            mink.FrameTask(s, "site", position_cost=1.0, orientation_cost=0.0,
+                           lm_damping=_FRAME_LM_DAMPING)
+            for s in self.scene.fingertip_sites
+        ]
+        self.rest_q = self._rest_pose()
+        cost = np.full(model.nv, _POSTURE_COST)
+        self._ty_qpos = np.array([self.scene.joint_qpos(n[-1]) for n in self.scene.joint_names])
+        cost[self.scene.tx_qpos] = _FOREARM_POSTURE_COST  # nq == nv: hinges and slides only
+        cost[self._ty_qpos] = _FOREARM_POSTURE_COST
+        self.posture_task = mink.PostureTask(model, cost=cost)
+        self.posture_task.set_target(self.rest_q)
+        self.configuration.update(self.rest_q)
+        rest_tips = self.fingertips()
+        # Where each hand's fingertips sit relative to its forearm at rest: places the forearm.
+        self._rest_tip_centre = np.stack([rest_tips[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
+                                          .mean(axis=0) for h in range(2)])
+        pairs = []
+        for prefix in HAND_PREFIXES:
+            hand = "rh_shadow_hand/" if prefix == "rh_" else "lh_shadow_hand/"
+            for j1, j2 in COUPLED_JOINTS:
+                pairs.append(tuple(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT,
+                                                     f"{hand}{prefix}{j}") for j in (j1, j2)))
+        self.coupling_task = _CouplingTask(model, pairs, _COUPLING_COST)
+        velocities = {}
+        for j in range(model.njnt):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+            slide = model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
+            velocities[name] = _SLIDE_MAX_VEL if slide else _HINGE_MAX_VEL
+        self.separation = HandSeparationLimit(self.scene, self.options.min_hand_gap_m)
+        self.limits = [
+            mink.ConfigurationLimit(model),
+            mink.VelocityLimit(model, velocities),
+            self.separation,
+        ]
+        self.reset()
+
+    def _rest_pose(self) -> np.ndarray:
+        """A relaxed playing posture: finger flexion joints part-way into their range."""
+        model = self.scene.model
+        q = np.zeros(model.nq)
+        for j in range(model.njnt):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+            if name.endswith(_CURLED_JOINTS):
+                lo, hi = model.jnt_range[j]
+                q[model.jnt_qposadr[j]] = lo + _REST_CURL * (hi - lo)
+        return q
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Restarts the warm start from ``q`` (default: the rest pose)."""
+        self.configuration.update(self.rest_q.copy() if q is None else np.asarray(q, float))
+
+    def fingertips(self) -> np.ndarray:
+        """(10, 3) fingertip site positions of the current configuration (m)."""
+        return self.configuration.data.site_xpos[self.site_ids].copy()
+
+    def _posture_for(self, targets: np.ndarray) -> np.ndarray:
+        """Rest pose with each forearm placed under the centre of its hand's targets.
+
+        Fingertip tasks alone leave the forearm slides and the wrist trading off freely (the
+        solution drifts along that null space); this prior pins it where a pianist's arm is.
+        """
+        q = self.rest_q.copy()
+        s = self.scene
+        for h in range(2):
+            tips = targets[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
+            tips = tips[~np.isnan(tips).any(axis=1)]
+            if not len(tips):
+                q[s.tx_qpos[h]] = self.configuration.q[s.tx_qpos[h]]
+                q[self._ty_qpos[h]] = self.configuration.q[self._ty_qpos[h]]
+                continue
+            centre = tips.mean(axis=0)
+            q[s.tx_qpos[h]] = (centre[1] - self._rest_tip_centre[h, 1]) * s.tx_axis_y[h]
+            # forearm_ty slides along -x (away from the player) for both hands.
+            q[self._ty_qpos[h]] = self._rest_tip_centre[h, 0] - centre[0]
+        return q
+
+    def solve(self, targets: np.ndarray) -> tuple[np.ndarray, int]:
+        """Moves the warm-started configuration toward one step's targets.
+
+        Args:
+            targets: (10, 3) fingertip targets (m); NaN rows are ignored (no target).
+
+        Returns:
+            (qpos copy, iterations used).
+        """
+        opts = self.options
+        active = ~np.isnan(targets).any(axis=1)
+        self.posture_task.set_target(self._posture_for(targets))
+        tasks: list[mink.Task] = [self.posture_task, self.coupling_task]
+        for i, task in enumerate(self.frame_tasks):
+            if active[i]:
+                task.set_target(mink.SE3.from_translation(targets[i]))
+                tasks.append(task)
+        dt_iter = _DT_S / opts.max_iters  # the velocity limits then bound the whole step
+        iters = 0
+        prev = np.inf
+        for iters in range(1, opts.max_iters + 1):
+            v = mink.solve_ik(self.configuration, tasks, dt_iter, _SOLVER, damping=_QP_DAMPING,
+                              limits=self.limits)
+            self.configuration.integrate_inplace(v, dt_iter)
+            err = np.linalg.norm(self.fingertips()[active] - targets[active], axis=1)
+            worst = float(err.max()) if err.size else 0.0
+            # Done when within tolerance, or when the posture prior / limits stop progress.
+            if worst < opts.tol_m or prev - worst < _STALL_M:
+                break
+            prev = worst
+        return self.configuration.q.copy(), iters
+
+    def solve_trajectory(self, targets: np.ndarray, q0: np.ndarray | None = None,
+                         progress=None) -> IKResult:
+        """Solves every step in order, each warm-started from the previous one.
+
+        Args:
+            targets: (T, 10, 3) fingertip targets (m); NaN rows ignored.
+            q0: initial configuration (default: rest pose, then the first step solved from it
+                with extra iterations so the episode does not start mid-motion).
+            progress: optional ``progress(n_done)`` callback.
+        """
+        t = len(targets)
+        nq = self.scene.model.nq
+        out = IKResult(np.zeros((t, nq)), np.zeros((t, NUM_FINGERS, 3)),
+                       np.full((t, NUM_FINGERS), np.nan), np.zeros(t, dtype=np.int64))
+        self.reset(q0)
+        if t and q0 is None:
+            for _ in range(4):  # settle onto the first targets before timing matters
+                self.solve(targets[0])
+        for k in range(t):
+            q, iters = self.solve(targets[k])
+            out.qpos[k] = q
+            out.iterations[k] = iters
+            out.achieved[k] = self.fingertips()
+            active = ~np.isnan(targets[k]).any(axis=1)
+            out.error[k, active] = np.linalg.norm(out.achieved[k, active] - targets[k, active],
+                                                  axis=1)
+            if progress is not None:
+                progress(k + 1)
+        return out

@@ -1,0 +1,330 @@
+"""Training windows over PANDORA shards, and the per-feature normaliser.
+
+A window at step ``t`` of an episode holds the observation horizon ``To`` (steps t-To+1 .. t) as
+the flattened conditioning and the prediction horizon ``Tp`` (steps t-To+1 .. t-To+Tp) of targets,
+as in Diffusion Policy; indices outside the episode repeat its first / last frame. The policy
+executes ``Ta`` of the ``Tp`` predicted actions, starting at the current step (index To-1).
+
+Conditioning per step = ``observation.state`` + ``observation.goal`` (current step + lookahead)
+[+ ``observation.fingertips``]. The target is the residual ``action - action.nominal`` or, for the
+ablation, the absolute ``action``. Every feature is mapped to [-1, 1] from its min/max: state,
+fingertips and absolute actions from ``meta/stats.json``; the goal from its known 0/1 range (so keys
+unseen in training still register); residuals from a pass over the training episodes (stats.json
+has no residual statistics).
+
+Small datasets are cached in memory (:class:`WindowDataset`); larger ones stream episode by episode
+through a shuffle buffer (:class:`StreamingWindowDataset`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
+
+from pandora_data.errors import PandoraError
+from pandora_data.schema import ACTION_DIM, GOAL_DIM, N_STEPS_LOOKAHEAD, STATE_DIM
+
+STATE = "observation.state"
+GOAL = "observation.goal"
+FINGERTIPS = "observation.fingertips"
+ACTION = "action"
+NOMINAL = "action.nominal"
+TARGET = "target"  # normaliser entry of the denoised quantity (residual or absolute action).
+
+_RANGE_EPS = 1e-4  # below this min-max range a dimension is treated as constant.
+_GOAL_RANGE = (0.0, 1.0)  # goal piano roll entries are on/off.
+DEFAULT_CACHE_FRAMES = 200_000  # above this many training frames, stream instead of caching.
+_SHUFFLE_BUFFER = 4096  # windows held by the streaming dataset's shuffle buffer.
+
+
+def open_shards(root: str | Path) -> Any:
+    """Opens a shard store with :class:`pandora_data.shards.ShardReader`, as a user error if bad."""
+    from pandora_data.shards import ShardReader
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise PandoraError(f"{root}: not a PANDORA shard store (no meta/info.json); build one with "
+                           "`pandora-data build`")
+    return ShardReader(root)
+
+
+@dataclass
+class FeatureRange:
+    """Min-max normalisation of one feature to [-1, 1], element-wise."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.lo = np.asarray(self.lo, dtype=np.float32)
+        self.hi = np.asarray(self.hi, dtype=np.float32)
+        rng = self.hi - self.lo
+        const = rng < _RANGE_EPS
+        # Constant dimensions are centred, not scaled (avoids dividing by ~0).
+        self.scale = np.where(const, 1.0, 2.0 / np.where(const, 1.0, rng)).astype(np.float32)
+        self.offset = np.where(const, -(self.lo + self.hi) / 2, -1.0 - self.lo * self.scale)
+        self.offset = self.offset.astype(np.float32)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return (x * self.scale + self.offset).astype(np.float32)
+
+    def unnormalize(self, y: np.ndarray) -> np.ndarray:
+        return ((y - self.offset) / self.scale).astype(np.float32)
+
+    def torch_unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        scale = torch.as_tensor(self.scale, device=y.device)
+        offset = torch.as_tensor(self.offset, device=y.device)
+        return (y - offset) / scale
+
+    def to_json(self) -> dict:
+        return {"min": self.lo.tolist(), "max": self.hi.tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> FeatureRange:
+        return cls(np.array(d["min"], dtype=np.float32), np.array(d["max"], dtype=np.float32))
+
+
+@dataclass
+class Normalizer:
+    """Per-feature min-max normalisers (saved as ``normalizer.json`` in checkpoints).
+
+    Attributes:
+        features: name -> range; names are schema features plus ``"target"``.
+        residual: whether ``"target"`` is ``action - action.nominal``.
+        use_fingertips: whether the conditioning includes ``observation.fingertips``.
+    """
+
+    features: dict[str, FeatureRange]
+    residual: bool = True
+    use_fingertips: bool = False
+
+    @property
+    def obs_dim(self) -> int:
+        """Conditioning size per observation step."""
+        n = STATE_DIM + (N_STEPS_LOOKAHEAD + 1) * GOAL_DIM
+        return n + (self.features[FINGERTIPS].lo.size if self.use_fingertips else 0)
+
+    def cond_frames(self, frames: dict[str, np.ndarray]) -> np.ndarray:
+        """Normalised per-step conditioning (N, obs_dim) from per-frame features (N, ...)."""
+        parts = [
+            self.features[STATE].normalize(frames[STATE]).reshape(len(frames[STATE]), -1),
+            self.features[GOAL].normalize(frames[GOAL]).reshape(len(frames[GOAL]), -1),
+        ]
+        if self.use_fingertips:
+            ft = frames[FINGERTIPS]
+            parts.append(self.features[FINGERTIPS].normalize(ft).reshape(len(ft), -1))
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    def target_frames(self, frames: dict[str, np.ndarray]) -> np.ndarray:
+        """Normalised per-step targets (N, action_dim)."""
+        return self.features[TARGET].normalize(raw_target(frames, self.residual))
+
+    def to_json(self) -> dict:
+        return {
+            "residual": self.residual,
+            "use_fingertips": self.use_fingertips,
+            "features": {k: v.to_json() for k, v in self.features.items()},
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> Normalizer:
+        feats = {k: FeatureRange.from_json(v) for k, v in d["features"].items()}
+        return cls(feats, bool(d["residual"]), bool(d["use_fingertips"]))
+
+    def save(self, path: str | Path) -> None:
+        from pandora_data.workdir import write_json
+
+        write_json(path, self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> Normalizer:
+        return cls.from_json(json.loads(Path(path).read_text()))
+
+
+def raw_target(frames: dict[str, np.ndarray], residual: bool) -> np.ndarray:
+    """The un-normalised denoising target (N, action_dim)."""
+    if residual:
+        return (frames[ACTION] - frames[NOMINAL]).astype(np.float32)
+    return frames[ACTION].astype(np.float32)
+
+
+def _stats_range(stats: dict, name: str) -> FeatureRange:
+    if name not in stats:
+        raise PandoraError(f"meta/stats.json has no statistics for {name!r}; rebuild the shards")
+    return FeatureRange(np.asarray(stats[name]["min"]), np.asarray(stats[name]["max"]))
+
+
+def fit_normalizer(
+    reader: Any, episodes: Sequence[int], residual: bool = True, use_fingertips: bool = False
+) -> Normalizer:
+    """Builds the normaliser from the shard stats (and the training episodes for residuals)."""
+    stats = reader.stats
+    feats = {
+        STATE: _stats_range(stats, STATE),
+        GOAL: FeatureRange(
+            np.full((N_STEPS_LOOKAHEAD + 1, GOAL_DIM), _GOAL_RANGE[0]),
+            np.full((N_STEPS_LOOKAHEAD + 1, GOAL_DIM), _GOAL_RANGE[1]),
+        ),
+    }
+    if use_fingertips:
+        feats[FINGERTIPS] = _stats_range(stats, FINGERTIPS)
+    if residual:
+        lo = np.full(ACTION_DIM, np.inf, dtype=np.float64)
+        hi = np.full(ACTION_DIM, -np.inf, dtype=np.float64)
+        for i in episodes:
+            r = raw_target(reader.episode(i), True)
+            lo, hi = np.minimum(lo, r.min(0)), np.maximum(hi, r.max(0))
+        feats[TARGET] = FeatureRange(lo, hi)
+    else:
+        feats[TARGET] = _stats_range(stats, ACTION)
+    return Normalizer(feats, residual, use_fingertips)
+
+
+def split_episodes(
+    num_episodes: int, val_fraction: float, seed: int
+) -> tuple[list[int], list[int]]:
+    """Seeded train/validation split by episode; (train, val), each sorted."""
+    if num_episodes < 1:
+        raise PandoraError("the shard store holds no episodes")
+    n_val = int(math.floor(num_episodes * val_fraction))
+    n_val = min(n_val, num_episodes - 1)  # always keep one training episode
+    perm = np.random.default_rng(seed).permutation(num_episodes)
+    return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
+
+
+@dataclass
+class Horizons:
+    """Observation (To), prediction (Tp) and executed action (Ta) horizons, in control steps."""
+
+    n_obs: int = 2
+    n_pred: int = 16
+    n_act: int = 8
+
+    def __post_init__(self) -> None:
+        if self.n_obs < 1 or self.n_pred < 1 or self.n_act < 1:
+            raise ValueError("horizons must be positive")
+        if self.n_obs - 1 + self.n_act > self.n_pred:
+            raise ValueError(
+                f"To-1+Ta = {self.n_obs - 1 + self.n_act} exceeds the prediction horizon "
+                f"Tp = {self.n_pred}"
+            )
+
+    def obs_index(self, t: int, n: int) -> np.ndarray:
+        """Frame indices of the observation window ending at step ``t`` (clipped to 0..n-1)."""
+        return np.clip(np.arange(t - self.n_obs + 1, t + 1), 0, n - 1)
+
+    def pred_index(self, t: int, n: int) -> np.ndarray:
+        """Frame indices of the prediction window for current step ``t`` (clipped)."""
+        start = t - self.n_obs + 1
+        return np.clip(np.arange(start, start + self.n_pred), 0, n - 1)
+
+
+@dataclass
+class _Episode:
+    cond: np.ndarray  # (N, obs_dim)
+    target: np.ndarray  # (N, action_dim)
+
+
+def _window(ep: _Episode, t: int, h: Horizons) -> tuple[np.ndarray, np.ndarray]:
+    n = len(ep.cond)
+    return ep.cond[h.obs_index(t, n)].reshape(-1), ep.target[h.pred_index(t, n)]
+
+
+def _load_episode(reader: Any, i: int, norm: Normalizer) -> _Episode:
+    frames = reader.episode(i)
+    return _Episode(norm.cond_frames(frames), norm.target_frames(frames))
+
+
+class WindowDataset(Dataset):
+    """All windows of the given episodes, cached in memory (normalised, float32).
+
+    Items are dicts with ``cond`` (To*obs_dim,) and ``target`` (Tp, action_dim) tensors.
+    """
+
+    def __init__(
+        self, reader: Any, episodes: Sequence[int], norm: Normalizer, horizons: Horizons
+    ) -> None:
+        self.horizons = horizons
+        self._episodes = [_load_episode(reader, i, norm) for i in episodes]
+        self._index = [
+            (e, t) for e, ep in enumerate(self._episodes) for t in range(len(ep.cond))
+        ]
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        e, t = self._index[k]
+        cond, target = _window(self._episodes[e], t, self.horizons)
+        return {"cond": torch.from_numpy(cond), "target": torch.from_numpy(target)}
+
+
+@dataclass
+class StreamingWindowDataset(IterableDataset):
+    """Windows streamed episode by episode through a shuffle buffer (for large datasets).
+
+    Episodes are shuffled per epoch and dealt round-robin to (rank, dataloader worker); each rank
+    yields exactly ``windows_per_rank`` windows (cycling its episodes if needed) so that DDP ranks
+    run the same number of steps.
+    """
+
+    reader: Any
+    episodes: Sequence[int]
+    norm: Normalizer
+    horizons: Horizons
+    frames_per_episode: Sequence[int]
+    rank: int = 0
+    world_size: int = 1
+    seed: int = 0
+    buffer_size: int = _SHUFFLE_BUFFER
+    epoch: int = field(default=0)
+
+    def __post_init__(self) -> None:
+        total = int(sum(self.frames_per_episode))
+        self.windows_per_rank = total // self.world_size
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.windows_per_rank
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank, wid])
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.episodes))
+        shard = self.rank * nw + wid
+        mine = [self.episodes[j] for j in order[shard :: self.world_size * nw]] or [
+            self.episodes[order[shard % len(order)]]
+        ]
+        quota = self.windows_per_rank // nw + (wid < self.windows_per_rank % nw)
+        buf: list[tuple[np.ndarray, np.ndarray]] = []
+        emitted = 0
+        cycle = 0
+        while emitted < quota:
+            ep = _load_episode(self.reader, mine[cycle % len(mine)], self.norm)
+            cycle += 1
+            for t in range(len(ep.cond)):
+                buf.append(_window(ep, t, self.horizons))
+                if len(buf) >= self.buffer_size:
+                    j = int(rng.integers(len(buf)))
+                    buf[j], buf[-1] = buf[-1], buf[j]
+                    cond, target = buf.pop()
+                    yield {"cond": torch.from_numpy(cond), "target": torch.from_numpy(target)}
+                    emitted += 1
+                    if emitted >= quota:
+                        return
+            if emitted + len(buf) >= quota:
+                break
+        rng.shuffle(buf)  # type: ignore[arg-type]
+        for cond, target in buf[: quota - emitted]:
+            yield {"cond": torch.from_numpy(cond), "target": torch.from_numpy(target)}
