@@ -15,6 +15,7 @@ Layout of ``W/<song_id>/`` (every path a stage reads or writes comes from :class
     aligned.mid               align: the MIDI in episode time (transposed, window cut, shifted so that
                               episode t=0 is 0 s), with sustain; what RoboPianist replays
     episode.parquet           retarget: one episode in the shard schema (see schema.py)
+    retarget_extra.parquet    retarget: IK targets, achieved fingertips, IK error per step
     reports/<stage>.json      every stage: inputs + hashes, versions, counts, quality figures, timings
 
 Every file is written to a temporary sibling and renamed into place, so a path that exists is finished.
@@ -114,6 +115,11 @@ class SongDir:
     @property
     def episode(self) -> Path:
         return self.root / "episode.parquet"
+
+    @property
+    def retarget_extra(self) -> Path:
+        """retarget: per-step IK targets, achieved fingertips, IK error, joint positions."""
+        return self.root / "retarget_extra.parquet"
 
     @property
     def reports_dir(self) -> Path:

@@ -80,7 +80,7 @@ class ConditionalResidualBlock1D(nn.Module):
     def apply(self, x: torch.Tensor, scale: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         """The block on ``x`` (B, c_in, T) with precomputed FiLM parameters."""
         out = self.conv1(x)
-        out = scale * out + bias
+        out = (1 + scale) * out + bias
         out = self.conv2(out)
         return out + self.residual_conv(x)
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pandora_data.errors import PandoraError
 from pandora_data.music.midi import MidiSong
 from pandora_data.music.onsets import best_lag, lag_range
 from pandora_data.piano import LOWEST_PITCH, NUM_KEYS, geometry
@@ -38,10 +39,12 @@ _SOFTMAX_T = 2.0  # temperature of the per-note confidence (cost units)
 _MAX_INTERP_GAP_S = 0.15  # fingertip samples further apart than this are not interpolated
 
 GRID_S = 0.01  # visual method time grid (s)
-_LOW_H_M = 0.015  # a fingertip this far above a key top or lower counts as "on" the key
+_LOW_H_M = 0.02  # a fingertip this far above its "on the key" height or lower counts as on it
+_FLOOR_PERCENTILE = 5.0  # a finger's "on the key" height, when depth sits above the key tops
 _FOOT_MARGIN_M = 0.003  # footprint tolerance of the visual method
 _W_DOWN = 0.5  # weight of the "finger comes down at the onset" term
 _ONSET_SIGMA_S = 0.03
+_MIN_MUSIC_SHARE = 0.3  # a lag must put this share of the sounding notes inside the video
 
 
 @dataclass(frozen=True)
@@ -240,10 +243,15 @@ def _key_signals(fp_t: np.ndarray, fp_xyz: np.ndarray, fp_valid: np.ndarray
     c, h, top = g.center, g.half_size, g.top_z
     for f in range(NUM_FINGERS):
         x, y, z = pos[:, f, 0:1], pos[:, f, 1:2], pos[:, f, 2:3]
+        # Monocular depth can sit centimetres above the keys: measure "low" from the finger's
+        # own lowest heights when they are above the key tops.
+        zs = z[ok[:, f], 0]
+        floor = float(np.percentile(zs, _FLOOR_PERCENTILE)) if len(zs) else 0.0
+        ref = np.maximum(top[None, :], floor)
         inside = ((np.abs(x - c[None, :, 0]) <= h[None, :, 0] + _FOOT_MARGIN_M)
                   & (np.abs(y - c[None, :, 1]) <= h[None, :, 1] + _FOOT_MARGIN_M)
                   & ok[:, f:f + 1])
-        low = np.clip((top[None, :] + _LOW_H_M - z) / _LOW_H_M, 0.0, 1.0) * inside
+        low = np.clip((ref + _LOW_H_M - z) / _LOW_H_M, 0.0, 1.0) * inside
         cover = np.maximum(cover, low)
         dl = np.zeros_like(low)
         dl[1:-1] = np.clip(low[2:] - low[:-2], 0.0, None) * 0.5
@@ -301,10 +309,16 @@ def visual_offset(song: MidiSong, fp_t: np.ndarray, fp_xyz: np.ndarray, fp_valid
     tot = _xcorr_keys(ones, roll.sum(axis=1, keepdims=True), lags)
     dhit = _xcorr_keys(down, ons, lags)
     dtot = _xcorr_keys(ones, ons.sum(axis=1, keepdims=True), lags)
-    cov = hit / np.maximum(tot, 1e-6)
-    dn = dhit / np.maximum(dtot, 1e-6)
+    # Lags where the video sees too little of the music say nothing (and divide noise by noise).
+    enough = tot >= _MIN_MUSIC_SHARE * float(roll.sum())
+    if not enough.any():
+        raise PandoraError("the fingertips and the MIDI barely overlap in time; check the files")
+    lags = lags[enough]
+    cov = hit[enough] / tot[enough]
+    dn = dhit[enough] / np.maximum(dtot[enough], 1e-6)
     dn = dn / max(float(dn.max()), 1e-9)
     score = cov + _W_DOWN * dn * float(cov.max())
-    est = best_lag(score, lags, GRID_S, quality=float(cov[np.argmax(score)]))
+    at = int(np.argmax(score))
+    est = best_lag(score, lags, GRID_S, quality=float(cov[at]))
     return VisualEstimate(offset_s=t0 + est.lag_s, confidence=est.confidence,
-                          cover=float(cov[np.argmax(score)]), separation=est.separation)
+                          cover=float(cov[at]), separation=est.separation)

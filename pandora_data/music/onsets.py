@@ -205,4 +205,11 @@ def match_envelopes(a: np.ndarray, b: np.ndarray, search: tuple[float, float] | 
         lags = lag_range(len(a), len(b), min_overlap=0.0, around=int(round(search[0] / HOP_S)),
                          radius=int(round(search[1] / HOP_S)))
     scores = normalised_xcorr(a, b, lags)
-    return best_lag(scores, lags, HOP_S)
+    # Only lags that put enough of the MIDI's onsets inside the audio count (not its silences).
+    from scipy.signal import correlate
+
+    inside = correlate(np.ones(len(a)), b, mode="full", method="fft")[len(b) - 1 + lags]
+    enough = inside >= _MIN_OVERLAP * float(b.sum())
+    if not enough.any():
+        raise PandoraError("the audio and the MIDI barely overlap in time; check the song's files")
+    return best_lag(scores[enough], lags[enough], HOP_S)

@@ -1,6 +1,6 @@
 """MIDI-only demonstrations: an ergonomic fingering planner and synthetic 3D fingertip trajectories.
 
-For a song with no video (or for the frames a video cannot explain) this plans, from the notes alone:
+For a song with no video (or for the frames a video cannot explain) this plans, from the notes:
 
 1. which hand plays each note: a Viterbi pass over the chords (notes starting in the same control
    step), each state a split of the chord's pitch-sorted notes between the hands, costed by hand
@@ -39,7 +39,7 @@ FINGER_SPACING_M = 0.022  # natural lateral distance between neighbouring finger
 MIN_SPACING_M = 0.012  # fingertips closer than this would overlap
 HOVER_ABOVE_BLACK_M = 0.015  # fingers rest this far above the black-key tops
 _MAX_HAND_SPAN_M = 0.22  # thumb-to-little stretch of a large adult hand
-_MAX_PAIR_SPAN_M = 0.045  # per finger step between non-thumb fingers
+_MAX_PAIR_SPAN_M = 0.06  # per finger step between non-thumb fingers (a wide hand)
 _THUMB_EXTRA_SPAN_M = 0.04  # the thumb opens wider than the other fingers
 _RAMP_STEPS = 2  # descent/lift ramps (control steps) when the notes leave room
 _MIDDLE_C_KEY = 39
@@ -65,7 +65,7 @@ _FINGER_PRIOR = (0.0, 0.0, 0.0, 0.1, 0.3)  # ring and little fingers are weaker
 _W_FINGER_MOVE = 0.5  # per finger spacing of hand-origin travel
 _W_SPEED = 2.0  # per m/s of hand travel above _COMFORT_SPEED
 _COMFORT_SPEED_M_S = 1.0
-_W_HELD_REUSE = 100.0  # the finger is still holding another key
+_W_HELD_REUSE = 1000.0  # the finger is still holding another key
 _W_QUICK_REUSE = 1.0  # the same finger on another key within _QUICK_S
 _QUICK_S = 0.3
 _W_HELD_ORDER = 20.0  # a new finger on the wrong side of a held finger
@@ -162,9 +162,6 @@ def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
             base = 0.0
             base += _W_REGISTER * (np.clip(left_y - y_mid, 0, None).sum()
                                    + np.clip(y_mid - right_y, 0, None).sum()) / 0.1
-            for hy in (left_y, right_y):
-                if len(hy) > 1:
-                    base += _W_SPAN * max(0.0, float(np.ptp(hy)) - _MAX_HAND_SPAN_M) / 0.02
             best, best_j = np.inf, -1
             best_mem = None
             for j, (pc, plc, prc, held, _) in enumerate(prev):
@@ -172,6 +169,11 @@ def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
                 n_left = s + sum(1 for h in held_now if h[2] == LEFT)
                 n_right = (m - s) + sum(1 for h in held_now if h[2] == RIGHT)
                 cost = pc + base
+                for hh, hy in ((LEFT, left_y), (RIGHT, right_y)):
+                    # The hand must also still reach the keys it holds.
+                    ys_all = np.concatenate([hy, [h[1] for h in held_now if h[2] == hh]])
+                    if len(ys_all) > 1:
+                        cost += _W_SPAN * max(0.0, float(np.ptp(ys_all)) - _MAX_HAND_SPAN_M) / 0.02
                 cost += _W_CAPACITY * (max(0, n_left - 5) + max(0, n_right - 5))
                 lc = float(left_y.mean()) if s else plc
                 rc = float(right_y.mean()) if m - s else prc
@@ -181,7 +183,7 @@ def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
                     cost += _W_HAND_MOVE * abs(rc - prc) / 0.1
                 if lc is not None and rc is not None and lc > rc:
                     cost += _W_HANDS_CROSS
-                for hoff, hy, hh in held_now:
+                for _hoff, hy, hh in held_now:
                     if hh == LEFT and len(right_y) and right_y.min() < hy:
                         cost += _W_HELD_CROSS
                     if hh == RIGHT and len(left_y) and left_y.max() > hy:

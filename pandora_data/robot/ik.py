@@ -289,7 +289,8 @@ class HandsIK:
         dt_iter = _DT_S / opts.max_iters  # the velocity limits then bound the whole step
         iters = 0
         prev = np.inf
-        for iters in range(1, opts.max_iters + 1):
+        while iters < opts.max_iters:
+            iters += 1
             v = mink.solve_ik(self.configuration, tasks, dt_iter, _SOLVER, damping=_QP_DAMPING,
                               limits=self.limits)
             self.configuration.integrate_inplace(v, dt_iter)

@@ -145,24 +145,31 @@ def _video_span(ctx: StageContext, tips, audio: np.ndarray | None) -> tuple[floa
     return None
 
 
-def _estimate(ctx: StageContext, song: MidiSong, audio, tips) -> dict[str, Any]:
+def _estimate(ctx: StageContext, song: MidiSong, audio, tips, warnings: list[str]
+              ) -> dict[str, Any]:
     """Both automatic estimates (whatever the inputs allow), each {offset_s, confidence}."""
     max_off = ctx.opt("align.max_offset_s")
     search = None if max_off is None else (0.0, float(max_off))
     out: dict[str, Any] = {"audio": None, "visual": None}
     if audio is not None:
         ref = str(ctx.opt("align.audio_reference", "synth"))
-        e = onsets.estimate_offset(audio, song, reference=ref, search=search)
-        out["audio"] = {"offset_s": e.lag_s, "confidence": e.confidence, "peak": e.peak,
-                        "separation": e.separation, "reference": ref}
+        try:
+            e = onsets.estimate_offset(audio, song, reference=ref, search=search)
+            out["audio"] = {"offset_s": e.lag_s, "confidence": e.confidence, "peak": e.peak,
+                            "separation": e.separation, "reference": ref}
+        except PandoraError as err:  # one method failing must not hide the other
+            warnings.append(f"audio method: {err}")
     if tips is not None:
-        e = fing.visual_offset(song, *tips, search=search)
-        out["visual"] = {"offset_s": e.offset_s, "confidence": e.confidence, "cover": e.cover,
-                         "separation": e.separation}
+        try:
+            v = fing.visual_offset(song, *tips, search=search)
+            out["visual"] = {"offset_s": v.offset_s, "confidence": v.confidence,
+                             "cover": v.cover, "separation": v.separation}
+        except PandoraError as err:
+            warnings.append(f"visual method: {err}")
     return out
 
 
-def _drift(song: MidiSong, audio: np.ndarray, offset: float, ref: str
+def fit_drift(song: MidiSong, audio: np.ndarray, offset: float, ref: str
            ) -> tuple[float, float, int]:
     """Linear drift from windowed audio estimates: t_video = (1 + drift) * t_midi + offset0."""
     a = onsets.audio_envelope(audio)
@@ -210,7 +217,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                             "fingering skipped, fingertips planned from the MIDI")
         if audio is None:
             warnings.append("no usable audio track: audio method skipped")
-        est = _estimate(ctx, song, audio, tips)
+        est = _estimate(ctx, song, audio, tips, warnings)
         cands = [(m, e) for m, e in est.items() if e is not None]
         if song_rec.offset_s is not None:
             offset, method, conf = float(song_rec.offset_s), "manual", 1.0
@@ -228,7 +235,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                                 f"(audio {est['audio']['offset_s']:.3f} s, "
                                 f"visual {est['visual']['offset_s']:.3f} s); using {method}")
         if _flag(ctx.opt("align.drift", False)) and audio is not None and method != "manual":
-            drift, offset0, n_drift = _drift(song, audio, offset,
+            drift, offset0, n_drift = fit_drift(song, audio, offset,
                                              str(ctx.opt("align.audio_reference", "synth")))
             if drift != 0.0:
                 song = song.warped(1.0 + drift)

@@ -34,9 +34,11 @@ _DEFAULT_PASSES = 3
 _DEFAULT_LEAD_STEPS = 1
 _DEEPER_M = 0.005  # per pass, extra depth for a finger that missed its note
 _MAX_EXTRA_DEPTH_M = 0.005
-_LIFT_M = 0.01
-_RELEASE_M = 0.006  # above the key top between two strikes of the same key  # per pass, extra height for a finger that pressed a wrong key
+_LIFT_M = 0.01  # per pass, extra height for a finger that pressed a wrong key
+_RELEASE_M = 0.006  # above the key top between two strikes of the same key
 _ONSET_TOLERANCE_STEPS = 1
+_ILC_GAIN = 0.8
+_ILC_SHIFT = 1
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
 
@@ -208,6 +210,39 @@ def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
     return out
 
 
+def _arm_actions() -> np.ndarray:
+    """Action indices of the slow, contact-free servos: forearm tx, ty and wrist, both hands."""
+    per_hand = np.array([0, 1, 20, 21])  # A_WRJ2, A_WRJ1, forearm_tx, forearm_ty
+    return np.concatenate([per_hand, per_hand + schema.HAND_ACTIONS])
+
+
+def _with_ilc(act: np.ndarray, ilc: np.ndarray) -> np.ndarray:
+    from pandora_data.robot.action import _action_map
+    from pandora_data.robot.scene import hands_scene
+
+    _, lo, hi = _action_map(hands_scene())
+    out = act.astype(np.float64) + ilc
+    out[:, :-1] = np.clip(out[:, :-1], lo, hi)
+    return out.astype(np.float32)
+
+
+def _update_ilc(ilc: np.ndarray, ik_qpos: np.ndarray, sim_joints: np.ndarray, scene) -> None:
+    """Iterative learning control on the arm servos: add the tracking error seen in replay.
+
+    The error of step t shows after the servo's lag, so it is applied ``_ILC_SHIFT`` steps
+    earlier; fingers are left out (their offset against a key is the press force we want).
+    """
+    idx = _arm_actions()
+    want = ik_qpos[:, scene.qpos_of_state]  # (T, 52) in robopianist's joints_pos order
+    m = len(sim_joints)
+    # joints_pos order per hand: WRJ2, WRJ1, ..., forearm_tx, forearm_ty
+    cols = np.array([0, 1, 24, 25, 26, 27, 50, 51])
+    err = want[:m, cols] - sim_joints[:, cols]
+    shifted = np.zeros_like(err)
+    shifted[:m - _ILC_SHIFT] = err[_ILC_SHIFT:]
+    ilc[:m, idx] += _ILC_GAIN * shifted
+
+
 def run(ctx: StageContext) -> dict[str, Any]:
     from pandora_data.robot import ik as ik_mod
 
@@ -241,10 +276,12 @@ def run(ctx: StageContext) -> dict[str, Any]:
     lead = np.zeros(kof.shape, dtype=np.int64)
     best = None
     history = []
+    ilc = np.zeros((n, schema.ACTION_DIM))
     for p in range(params["correction_passes"] + 1):
         targets, _led_kof = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead,
                                             params)
         act, res = rt.actions(targets, sustain, f"retarget expert pass {p}")
+        act = _with_ilc(act, ilc)
         rep = rt.replay(act)
         history.append(_prf4(rep.metrics))
         ctx.log(f"retarget pass {p}: onset F1 {rep.metrics['onset_f1']:.3f}, "
@@ -253,8 +290,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
             best = (act, res, rep, targets, p)
         if rep.metrics["onset_f1"] >= 1.0 or p == params["correction_passes"]:
             break
-        if _correct(depth, lift, kof, rep, goal, lead) == 0 and rep.metrics["onset_f1"] >= 1.0:
-            break
+        _correct(depth, lift, kof, rep, goal, lead)
+        _update_ilc(ilc, res.qpos, rep.joints, rt.ik.scene)
     act, res, rep, targets, best_pass = best
 
     human = np.where(np.isnan(fingertips), res.achieved, fingertips)  # episode has no NaN

@@ -44,8 +44,8 @@ _CLASH_COST = 2.0
 _DUPLICATE_HAND_SIZES = 0.35
 _VELOCITY_GAIN = 0.5  # exponential smoothing of the centroid velocity (px/frame)
 
-DEFAULT_MIN_CUTOFF_HZ = 1.5
-DEFAULT_BETA = 0.05  # Hz per (px/s) of landmark image speed
+DEFAULT_MIN_CUTOFF_HZ = 1.0
+DEFAULT_BETA = 0.02  # Hz per (px/s) of landmark image speed: 2 px jitter -> ~1/4, lag ~13 ms at 400 px/s
 DEFAULT_D_CUTOFF_HZ = 1.0
 
 

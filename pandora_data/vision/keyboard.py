@@ -292,7 +292,7 @@ def background(frames: Sequence[np.ndarray], masks: Sequence[np.ndarray | None] 
     Args:
         frames: grey (h, w) images (any dtype).
         masks: optional per-frame bool (h, w) masks of pixels to ignore (e.g. tracked hands); a
-            pixel hidden in too many frames falls back to the plain median.
+            pixel hidden in every frame falls back to the plain median.
 
     Returns:
         (h, w) float32 image.
@@ -305,7 +305,7 @@ def background(frames: Sequence[np.ndarray], masks: Sequence[np.ndarray | None] 
     stack[hidden] = np.nan
     seen = (~hidden).sum(axis=0)
     out = plain.copy()
-    enough = seen >= max(3, len(frames) // 5)  # too few looks at a pixel: keep the plain median
+    enough = seen >= 1  # an unhidden look beats a median the hand dominates
     if enough.any():
         out[enough] = np.nanmedian(stack[:, enough], axis=0)
     return out.astype(np.float32)
@@ -833,8 +833,11 @@ def _walk(gray: np.ndarray, g: np.ndarray, core: int, white: float, black: float
                 break
         return last
 
-    while not _key_passes(gray, g, core, white, black) and core < limits[1]:
+    start = core
+    while not _key_passes(gray, g, core, white, black):
         core += 1
+        if core > min(limits[1], start + 12):
+            return start, start
     new_lo = extend(core, -1, limits[0])
     new_hi = extend(core, 1, limits[1])
     # A keyboard ends on white keys; a black key at an end is only kept where the image cuts it.
@@ -969,6 +972,8 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
     matched = fit.pitches[fit.pitches >= 0]
     core = int(np.median(matched))
     lo, hi = _walk(gray, g, core, white, black)
+    if len(_white_pitches(lo, hi)) < _MIN_VISIBLE_WHITE:
+        raise _fail("white keys are not where the black keys put them", 35)
     ref = _refine(gray, g, lo, hi, white, black, iters=2)
     vlo, vhi = _walk(gray, ref.g, core, white, black)
     cands = _octave_candidates(vlo, vhi, midi_pitches)
@@ -1161,6 +1166,9 @@ def _pattern_contrast(gray: np.ndarray, g: np.ndarray, lowest: int, n_white: int
 _WHITE_BGR = (0, 200, 0)
 _BLACK_BGR = (0, 140, 255)
 _LABEL_BGR = (255, 0, 255)
+_OVERLAY_MIN_PX = 1280
+_RENDER_SUPERSAMPLE = 4
+_REAL_BLACK_WIDTH = 0.58  # a real black key's width, in white-key pitches
 _NOTE_NAMES = ("C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B")
 
 
@@ -1170,20 +1178,30 @@ def pitch_name(pitch: int) -> str:
 
 
 def draw_overlay(image_bgr: np.ndarray, cal: KeyboardCalibration) -> np.ndarray:
-    """Draws key outlines (white keys green, black keys orange) and C-key labels on a copy."""
+    """Draws key outlines (white keys green, black keys orange) and C-key labels on a copy.
+
+    Small frames are enlarged by an integer factor (to >= ``_OVERLAY_MIN_PX`` on the longer side)
+    so that one-pixel key gaps and labels stay legible.
+    """
     out = np.ascontiguousarray(image_bgr.copy())
     if out.ndim == 2:
         out = cv2.cvtColor(out.astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    up = max(1, int(np.ceil(_OVERLAY_MIN_PX / max(out.shape[:2]))))
+    if up > 1:
+        out = cv2.resize(out, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
+    # pixel centres: p_up = (p + 0.5) * up - 0.5
+    zoom = np.array([[up, 0, 0.5 * (up - 1)], [0, up, 0.5 * (up - 1)], [0, 0, 1.0]])
     scale = max(out.shape[:2]) / 640.0
-    thick = max(1, int(round(scale)))
+    thick = max(1, int(round(scale / 2)))
     for black in (False, True):
         for k in cal.keys:
             if k.black != black:
                 continue
-            poly = np.round(k.polygon_px).astype(np.int32).reshape(-1, 1, 2)
+            poly = _apply(zoom, k.polygon_px)
+            poly = np.round(poly * 16).astype(np.int32).reshape(-1, 1, 2)
             cv2.polylines(out, [poly], True, _BLACK_BGR if black else _WHITE_BGR, thick,
-                          cv2.LINE_AA)
-    g = np.linalg.inv(cal.homography)
+                          cv2.LINE_AA, shift=4)
+    g = zoom @ np.linalg.inv(cal.homography)
     m = _model()
     for k in cal.keys:
         if k.pitch % 12 or k.black:
@@ -1209,18 +1227,21 @@ def render_model_keyboard(g: np.ndarray, image_size: tuple[int, int], pitch_rang
     """Draws the model keyboard seen through piano -> image homography ``g`` (BGR uint8).
 
     White keys are light with thin grey gaps, black keys dark, on a dark body (behind the keys)
-    and a mid-grey floor; useful to test detection against known geometry.
+    and a mid-grey floor; useful to test detection against known geometry. Black keys are drawn
+    where and as wide as on a real keyboard (:func:`_real_black_y`), not as the model's boxes.
     """
     w, h = image_size
     m = _model()
-    img = np.full((h, w, 3), 120, np.uint8)
+    ss = _RENDER_SUPERSAMPLE  # drawn large and area-averaged down: edges land where g puts them
+    img = np.full((h * ss, w * ss, 3), 120, np.uint8)
+    up = np.array([[ss, 0, 0.5 * (ss - 1)], [0, ss, 0.5 * (ss - 1)], [0, 0, 1.0]]) @ g
     lo, hi = pitch_range
     y0 = _key_y(lo) - 0.5 * m.pitch_m
     y1 = _key_y(hi) + 0.5 * m.pitch_m
 
     def poly(pts: list[tuple[float, float]], colour: tuple[int, int, int]) -> None:
-        uv = _apply(g, np.array(pts, float))
-        cv2.fillPoly(img, [np.round(uv * 16).astype(np.int32)], colour, cv2.LINE_AA, shift=4)
+        uv = _apply(up, np.array(pts, float))
+        cv2.fillPoly(img, [np.round(uv * 16).astype(np.int32)], colour, cv2.LINE_8, shift=4)
 
     body_back = m.back - 0.12
     poly([(m.back, y0 - 0.03), (m.back, y1 + 0.03), (body_back, y1 + 0.03),
@@ -1230,11 +1251,13 @@ def render_model_keyboard(g: np.ndarray, image_size: tuple[int, int], pitch_rang
     poly([(m.white_front, y0), (m.white_front, y1), (m.back, y1), (m.back, y0)], (236, 238, 240))
     for p in _white_pitches(lo, hi)[:-1]:
         ye = _key_y(p) + 0.5 * m.pitch_m
-        a, b = _apply(g, np.array([[m.white_front, ye], [m.back, ye]]))
+        a, b = _apply(up, np.array([[m.white_front, ye], [m.back, ye]]))
         cv2.line(img, tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)),
-                 (150, 150, 150), 1, cv2.LINE_AA, shift=4)
+                 (150, 150, 150), ss, cv2.LINE_8, shift=4)
+    half = 0.5 * _REAL_BLACK_WIDTH * m.pitch_m
     for p in range(lo, hi + 1):
         if piano.is_black(p):
-            xf, xb, ylo, yhi = _key_box(p)
-            poly([(xf, ylo), (xf, yhi), (xb, yhi), (xb, ylo)], (25, 22, 20))
-    return img
+            y = _real_black_y(p)
+            poly([(m.black_front, y - half), (m.black_front, y + half), (m.back, y + half),
+                  (m.back, y - half)], (25, 22, 20))
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)

@@ -10,6 +10,7 @@ only needs PyPI). The lite palm detector is never used: it misses small hands in
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 import sys
 import tempfile
@@ -41,6 +42,14 @@ _PIP_TIMEOUT_S = 600
 _TFLITE_MAGIC = b"TFL3"  # FlatBuffer file identifier of a TFLite model, at byte offset 4.
 _TFLITE_MAGIC_OFFSET = 4
 _MIN_TFLITE_BYTES = 1024
+
+# Members are aligned like Android's zipalign so TFLite can map them in place instead of copying
+# ("unaligned buffer" warning): padding goes in an extra field of the local header.
+_ALIGN_BYTES = 64
+_ALIGN_EXTRA_ID = 0xD935  # zipalign's extra-field id: 2 bytes alignment, then padding
+_LOCAL_HEADER_BYTES = 30
+_EXTRA_HEADER_BYTES = 6  # id, size, alignment (3 x uint16)
+_CACHE_FILE_MODE = 0o644
 
 HOW_GIVEN = "given"
 HOW_CACHED = "cached"
@@ -157,10 +166,21 @@ def task_from_wheel(wheel: Path, dest: Path) -> Path:
                     except KeyError:
                         raise PandoraError(f"{wheel}: lacks {src}; cannot build the hand model"
                                            ) from None
-                    out.writestr(zipfile.ZipInfo(name, date_time=(2025, 1, 1, 0, 0, 0)), data)
+                    out.writestr(_aligned_info(name, out.fp.tell()), data)
+            tmp.chmod(_CACHE_FILE_MODE)
     except zipfile.BadZipFile as e:
         raise PandoraError(f"{wheel}: not a wheel ({e}); cannot build the hand model") from None
     return dest
+
+
+def _aligned_info(name: str, header_offset: int) -> zipfile.ZipInfo:
+    """A ZipInfo whose stored data will start at a multiple of :data:`_ALIGN_BYTES`."""
+    zi = zipfile.ZipInfo(name, date_time=(2025, 1, 1, 0, 0, 0))
+    zi.compress_type = zipfile.ZIP_STORED
+    data_start = header_offset + _LOCAL_HEADER_BYTES + len(name.encode()) + _EXTRA_HEADER_BYTES
+    pad = -data_start % _ALIGN_BYTES
+    zi.extra = struct.pack("<HHH", _ALIGN_EXTRA_ID, 2 + pad, _ALIGN_BYTES) + bytes(pad)
+    return zi
 
 
 def _download_wheel(folder: Path) -> Path:

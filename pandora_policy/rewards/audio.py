@@ -31,6 +31,7 @@ harmonics) takes over, and the result names which one was used.
 from __future__ import annotations
 
 import functools
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,14 @@ _ENERGY_FLOOR_DB = -60.0  # frame RMS (dB re full scale) mapped to 0 in the ener
 _SILENCE_DB = -50.0  # a window whose loudest frame is below this is silent.
 _SUB_BLOCKS = 5  # energy/onset envelope resolution within a window.
 _ONSET_SMOOTH_S = 0.05  # Gaussian smoothing of the onset strength: a few-ms shift is no miss.
+# Timing tolerance: each performed window may slide up to _MAX_LAG_S against the target's, at a
+# cost growing linearly with the lag, so "slightly late" is far closer than any pitch error but
+# still strictly below exact.
+_MAX_LAG_S = 0.15
+_LAG_STEP_FRAMES = 2
+_LAG_COST_COS = 0.05  # cosine lost at the full lag
+_LAG_COST_DIST = 0.2  # squared distance added at the full lag
+_SILENT_DB_PAD = -200.0  # energy of the frames a lag shifts in from outside the signal
 _RELEASE_S = 0.3  # extra audio rendered after the last step so releases are heard.
 _DEFAULT_VELOCITY = 80  # key states carry no velocity; both renders use the same one.
 _SUSTAIN_CC = 64
@@ -275,12 +284,16 @@ def frame_features(audio: np.ndarray, sr: int = SAMPLE_RATE_HZ) -> FrameFeatures
 
     audio = np.asarray(audio, dtype=np.float32)
     n_frames = 1 + len(audio) // _HOP
-    cqt = np.abs(
-        librosa.cqt(
-            audio, sr=sr, hop_length=_HOP, fmin=_CQT_FMIN_HZ,
-            n_bins=NUM_KEYS * _BINS_PER_SEMITONE, bins_per_octave=12 * _BINS_PER_SEMITONE,
-        )
-    ).T[:n_frames, ::_BINS_PER_SEMITONE]
+    with warnings.catch_warnings():
+        # librosa warns that its top-octave FFT exceeds very short (sub-second) signals; the
+        # result is still correct, just zero-padded.
+        warnings.filterwarnings("ignore", message="n_fft=.*too large", category=UserWarning)
+        cqt = np.abs(
+            librosa.cqt(
+                audio, sr=sr, hop_length=_HOP, fmin=_CQT_FMIN_HZ,
+                n_bins=NUM_KEYS * _BINS_PER_SEMITONE, bins_per_octave=12 * _BINS_PER_SEMITONE,
+            )
+        ).T[:n_frames, ::_BINS_PER_SEMITONE]
     logcqt = np.log1p(_LOG_COMPRESSION * cqt)
     flux = librosa.onset.onset_strength(
         S=logcqt.T, sr=sr, hop_length=_HOP, lag=1, max_size=1, aggregate=np.sum, center=False
@@ -359,18 +372,46 @@ def compare_windows(
     return cos, nsd
 
 
+def _shifted(f: FrameFeatures, lag: int) -> FrameFeatures:
+    """Features delayed by ``lag`` frames (frame i of the result is frame i + lag of ``f``)."""
+    if lag == 0:
+        return f
+
+    def shift(x: np.ndarray, pad: float) -> np.ndarray:
+        out = np.full_like(x, pad)
+        if lag > 0:
+            out[: len(x) - lag] = x[lag:]
+        else:
+            out[-lag:] = x[: len(x) + lag]
+        return out
+
+    return FrameFeatures(shift(f.logcqt, 0.0), shift(f.flux, 0.0),
+                         shift(f.energy_db, _SILENT_DB_PAD))
+
+
 def audio_score_signals(
     target_audio: np.ndarray, perf_audio: np.ndarray, window_s: float, synth: str,
     sr: int = SAMPLE_RATE_HZ,
 ) -> AudioScore:
-    """Score two equally long audio signals window by window."""
+    """Score two equally long audio signals window by window.
+
+    Each window's score is the best over performed-window lags within +-``_MAX_LAG_S``, less a
+    cost linear in the lag (timing tolerance, see the constants).
+    """
     ft, fp = frame_features(target_audio, sr), frame_features(perf_audio, sr)
     fpw = max(1, int(round(window_s * sr / _HOP)))
     n_windows = max(1, int(np.ceil(len(ft.energy_db) / fpw)))
     flux_scale = max(float(ft.flux.max()), float(fp.flux.max()), 1e-6)
     vt, st = window_vectors(ft, fpw, n_windows, flux_scale)
-    vp, sp = window_vectors(fp, fpw, n_windows, flux_scale)
-    cos, nsd = compare_windows(vt, st, vp, sp)
+    max_lag = int(round(_MAX_LAG_S * sr / _HOP))
+    cos = np.full(n_windows, -np.inf)
+    nsd = np.full(n_windows, -np.inf)
+    for lag in range(-max_lag, max_lag + 1, _LAG_STEP_FRAMES):
+        vp, sp = window_vectors(_shifted(fp, lag), fpw, n_windows, flux_scale)
+        c, d = compare_windows(vt, st, vp, sp)
+        frac = abs(lag) / max(max_lag, 1)
+        cos = np.maximum(cos, c - _LAG_COST_COS * frac)
+        nsd = np.maximum(nsd, d - _LAG_COST_DIST * frac)
     return AudioScore(float(cos.mean()), float(nsd.mean()), cos, nsd, synth, window_s)
 
 

@@ -80,7 +80,7 @@ def test_hand_finger_ordering(planned):
     assert (y[:, 5] > y[:, 9]).all()  # left thumb at higher y than left little
     right_ok = (np.diff(y[:, :5], axis=1) > 0).all(axis=1).mean()
     left_ok = (np.diff(y[:, 5:], axis=1) < 0).all(axis=1).mean()
-    assert min(right_ok, left_ok) >= (1.0 if name.startswith("twinkle") else 0.98)
+    assert min(right_ok, left_ok) == 1.0
     # spacing of a real hand: neighbouring free fingertips ~2 cm apart
     gaps = np.abs(np.diff(y[:, :5], axis=1))
     assert 0.012 <= np.median(gaps) <= 0.04

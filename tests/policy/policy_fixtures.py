@@ -65,7 +65,8 @@ def two_second_midi(path: Path) -> Path:
     pm = pretty_midi.PrettyMIDI()
     inst = pretty_midi.Instrument(program=0)
     for i, pitch in enumerate((60, 62, 64, 65, 67)):
-        inst.notes.append(pretty_midi.Note(80, pitch, 0.1 + 0.35 * i, 0.35 + 0.35 * i))
+        inst.notes.append(pretty_midi.Note(80, pitch, 0.1 + 0.38 * i, 0.4 + 0.38 * i))
+    inst.notes[-1].end = 2.0
     pm.instruments.append(inst)
     pm.write(str(path))
     return path

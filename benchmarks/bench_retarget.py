@@ -1,0 +1,83 @@
+"""Retarget benchmark: IK frames/s per core, IK iterations per frame, replay steps/s vs bare env.
+
+Runs the retarget stage on robopianist's two bundled songs (synthetic MIDI-only demonstrations
+from tests/data/retarget_demo.py until the music planner lands) and prints, per song, the
+corrected expert's and the nominal's replay metrics, the IK error, and the speeds, plus the bare
+RoboPianist env's steps/s on the same song (zero actions) as the ratio's reference.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_retarget.py [--passes N] [--clip S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from pandora_data.manifest import Song  # noqa: E402
+from pandora_data.robot.env import make_env  # noqa: E402
+from pandora_data.runner import StageContext  # noqa: E402
+from pandora_data.stages import retarget  # noqa: E402
+from pandora_data.workdir import SongDir  # noqa: E402
+from tests.data.retarget_demo import write_demo_song  # noqa: E402
+
+_SONGS = ("twinkle-twinkle-trimmed", "nocturne-trimmed")
+
+
+def _bare_env_rate(midi: Path) -> float:
+    env = make_env(midi)
+    ts = env.reset()
+    zero = np.zeros(env.action_spec().shape)
+    n, t0 = 0, time.perf_counter()
+    while not ts.last():
+        ts = env.step(zero)
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    import robopianist
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--passes", type=int, default=3)
+    ap.add_argument("--clip", type=float, default=None, help="seconds of each song")
+    args = ap.parse_args()
+    data = Path(robopianist.__file__).parent / "music" / "data" / "rousseau"
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in _SONGS:
+            wd = SongDir.of(tmp, name)
+            aligned = write_demo_song(wd.root, data / f"{name}.mid", args.clip)
+            ctx = StageContext(song=Song(id=name, midi=str(aligned)), wd=wd,
+                               options={"retarget.correction_passes": args.passes},
+                               log=lambda m: None)
+            t0 = time.perf_counter()
+            rep = retarget.run(ctx)
+            wall = time.perf_counter() - t0
+            bare = _bare_env_rate(aligned)
+            tm = rep["timings"]
+            out[name] = rep
+            print(f"{name}: {rep['frames']} frames, stage {wall:.1f} s")
+            print(f"  expert  replay {json.dumps(rep['replay'])}")
+            print(f"  nominal replay {json.dumps(rep['nominal_replay'])}")
+            print(f"  IK error mm {rep['ik_error_mm']}, iterations/frame "
+                  f"{rep['ik_iterations_per_frame']}, passes {rep['correction_passes']} "
+                  f"(best {rep['best_pass']})")
+            print(f"  IK {tm['ik_frames_per_s']} frames/s/core (goal >= 1000); replay "
+                  f"{tm['replay_steps_per_s']} steps/s vs bare env {bare:.0f} steps/s "
+                  f"(ratio {tm['replay_steps_per_s'] / bare:.2f})")
+    print(json.dumps({k: {"replay": v["replay"], "nominal_replay": v["nominal_replay"]}
+                      for k, v in out.items()}))
+
+
+if __name__ == "__main__":
+    main()

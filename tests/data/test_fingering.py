@@ -1,0 +1,89 @@
+"""Fingering from fingertips (pandora_data.music.fingering)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pandora_data.music import fingering
+from pandora_data.music.midi import from_arrays, load_midi
+from pandora_data.piano import geometry
+
+_RAISE_M = 0.015  # fingers not playing hover this far above the key tops
+
+
+def _song(name: str):
+    import robopianist
+
+    s = load_midi(Path(robopianist.__file__).parent / "music/data/rousseau" / name)
+    return s.cut(s.first_onset)
+
+
+def _tracks(song, fingers, rng):
+    """Fingertips at each onset: the assigned finger on its key's press point, the other fingers
+    of its hand 2.2 cm apart and raised, the other hand elsewhere (raised); 2 mm noise."""
+    g = geometry()
+    n = song.n_notes
+    tips = np.zeros((n, 10, 3))
+    for i in range(n):
+        k = song.pitch[i] - 21
+        f = fingers[i]
+        side = 1.0 if f < 5 else -1.0
+        p = g.press_point(k)
+        for j in range(5):
+            ff = (f // 5) * 5 + j
+            tips[i, ff] = p + [0, side * (j - f % 5) * 0.022, _RAISE_M]
+        other = 5 if f < 5 else 0
+        for j in range(5):
+            tips[i, other + j] = p + [0.0, -side * (0.25 + 0.022 * j), 0.03]
+        # chord mates sit on their own keys
+        same = np.nonzero(np.abs(song.onset_s - song.onset_s[i]) <= fingering.CHORD_WINDOW_S)[0]
+        for m in same:
+            tips[i, fingers[m]] = g.press_point(song.pitch[m] - 21)
+    tips += rng.normal(0, 0.002, tips.shape)
+    return tips
+
+
+@pytest.mark.parametrize("name", ["twinkle-twinkle-trimmed.mid", "nocturne-trimmed.mid"])
+def test_exact_on_synthetic_tracks(name):
+    from pandora_data.music.planner import plan
+
+    song = _song(name)
+    truth = plan(song, 0.05).finger  # a plausible fingering to recover
+    tips = _tracks(song, truth, np.random.default_rng(0))
+    res = fingering.assign(song, tips, np.ones((song.n_notes, 10), dtype=bool))
+    assert np.array_equal(res.finger, truth)
+    assert res.explained.all()
+    assert res.confidence.min() > 0.5
+
+
+def test_unexplained_notes_are_flagged_not_dropped():
+    g = geometry()
+    song = from_arrays([60, 64, 67], [0.0, 0.5, 1.0], [0.4, 0.9, 1.4])
+    tips = np.zeros((3, 10, 3))
+    for i, f in enumerate([1, 2, 3]):
+        tips[i] = g.press_point(60 - 21) + np.array([0.0, 0.3, 0.05])  # everything far away
+        tips[i, f] = g.press_point(song.pitch[i] - 21)
+    valid = np.ones((3, 10), dtype=bool)
+    valid[2] = False  # nothing tracked at the third onset
+    tips[1, 2] += [0.0, 0.05, 0.0]  # the nearest finger is 5 cm off its key
+    res = fingering.assign(song, tips, valid)
+    assert res.finger[0] == 1 and res.explained[0]
+    assert res.finger[1] == 2 and not res.explained[1]
+    assert 0 <= res.finger[2] <= 9 and not res.explained[2] and res.confidence[2] == 0.0
+
+
+def test_sample_interpolates_and_respects_gaps():
+    t = np.array([0.0, 0.1, 0.2, 1.0])
+    xyz = np.zeros((4, 10, 3))
+    xyz[:, :, 0] = t[:, None]
+    valid = np.ones((4, 10), dtype=bool)
+    valid[1, 3] = False
+    pos, ok = fingering.sample(np.array([0.05, 0.15, 0.6, 1.0]), t, xyz, valid)
+    assert ok[0, :3].all() and pos[0, 0, 0] == pytest.approx(0.05)
+    assert not ok[2].any()  # 0.8 s gap: not interpolated
+    assert ok[3].all()  # exact sample
+    assert ok[1, 0] and pos[1, 0, 0] == pytest.approx(0.15)
+    assert not ok[0, 3] and not ok[1, 3]  # finger 3 lost at 0.1 s: its 0.2 s gap is too long

@@ -1,0 +1,84 @@
+"""Metric definitions: RoboPianist's P/R/F1 (vs sklearn and the evaluation wrapper) and onset F1."""
+
+from __future__ import annotations
+
+import numpy as np
+import pretty_midi
+import pytest
+
+from pandora_data.metrics import onset_f1, robopianist_prf
+
+
+def test_prf_matches_sklearn_per_step_mean():
+    from sklearn.metrics import precision_recall_fscore_support
+
+    rng = np.random.default_rng(0)
+    goals = rng.random((60, 89)) < 0.03
+    keys = rng.random((60, 88)) < 0.03
+    goals[:10, :88] = False  # silent steps, some played silently, some not
+    keys[:5] = False
+    ref = np.array([precision_recall_fscore_support(g[:88].astype(float), k.astype(float),
+                                                    average="binary", zero_division=1)[:3]
+                    for g, k in zip(goals, keys, strict=True)]).mean(axis=0)
+    got = robopianist_prf(keys, goals)
+    assert got["precision"] == pytest.approx(ref[0], abs=1e-12)
+    assert got["recall"] == pytest.approx(ref[1], abs=1e-12)
+    assert got["f1"] == pytest.approx(ref[2], abs=1e-12)
+
+
+def test_prf_matches_robopianist_wrapper_on_a_rollout(tmp_path):
+    from robopianist.wrappers.evaluation import MidiEvaluationWrapper
+
+    from pandora_data.robot.env import make_env
+
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    for i, p in enumerate((60, 64, 67, 72)):
+        inst.notes.append(pretty_midi.Note(80, p, 0.2 + 0.3 * i, 0.45 + 0.3 * i))
+    pm.instruments.append(inst)
+    midi = tmp_path / "song.mid"
+    pm.write(str(midi))
+    env = MidiEvaluationWrapper(make_env(midi))
+    rng = np.random.default_rng(1)
+    spec = env.action_spec()
+    ts = env.reset()
+    keys, goals = [], []
+    while not ts.last():
+        goals.append(np.asarray(ts.observation["goal"])[:89])
+        ts = env.step(rng.uniform(spec.minimum, spec.maximum))
+        keys.append(env.task.piano.activation.copy())
+    ref = env.get_musical_metrics()
+    got = robopianist_prf(np.array(keys), np.array(goals))
+    assert np.array(keys).any(), "random actions should press some keys"
+    for k in ("precision", "recall", "f1"):
+        assert got[k] == pytest.approx(ref[k], abs=1e-12)
+
+
+def _roll(t: int, notes: list[tuple[int, int, int]]) -> np.ndarray:
+    a = np.zeros((t, 89), dtype=np.float32)
+    for key, s, e in notes:
+        a[s:e, key] = 1
+    return a
+
+
+def test_onset_f1_cases():
+    goal = _roll(20, [(40, 2, 6), (44, 8, 12), (40, 14, 18)])
+    exact = onset_f1(goal[:, :88], goal)
+    assert exact["f1"] == 1.0 and exact["tp"] == 3
+    silence = onset_f1(np.zeros((20, 88)), goal)
+    assert silence["f1"] == 0.0 and silence["recall"] == 0.0
+    late1 = onset_f1(_roll(20, [(40, 3, 7), (44, 9, 13), (40, 15, 19)])[:, :88], goal)
+    assert late1["f1"] == 1.0
+    late2 = onset_f1(_roll(20, [(40, 4, 7), (44, 10, 13), (40, 16, 19)])[:, :88], goal)
+    assert late2["tp"] == 0 and late2["fp"] == 3 and late2["fn"] == 3
+    extra = onset_f1(_roll(20, [(40, 2, 6), (44, 8, 12), (40, 14, 18), (50, 5, 7)])[:, :88],
+                     goal)
+    assert extra["fp"] == 1 and extra["tp"] == 3
+    assert extra["precision"] == pytest.approx(0.75)
+    # A held key through a re-strike is one key-down: the second note is missed.
+    restrike = _roll(10, [(40, 1, 4), (40, 5, 8)])
+    held = onset_f1(_roll(10, [(40, 1, 8)])[:, :88], restrike)
+    assert held["tp"] == 1 and held["fn"] == 1
+    assert onset_f1(np.zeros((5, 88)), np.zeros((5, 89)))["f1"] == 1.0
+    with pytest.raises(ValueError):
+        onset_f1(np.zeros((5, 88)), np.zeros((6, 89)))

@@ -1,0 +1,89 @@
+"""End-to-end evaluation on a real 2-second song in RoboPianist's physics."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pandora_data.errors import PandoraError
+from pandora_policy.data import open_shards
+from pandora_policy.env import SongEnv, episode_midi
+from pandora_policy.evaluate import evaluate, markdown_table, rollout
+from pandora_policy.policy import PolicyConfig
+from pandora_policy.train import TrainConfig, train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from policy_fixtures import two_second_midi, write_song_shards  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def song(tmp_path_factory) -> tuple[Path, Path]:
+    """(shards, midi) of the 2-second song, and a briefly trained run on it."""
+    root = tmp_path_factory.mktemp("eval")
+    midi = two_second_midi(root / "song.mid")
+    shards = write_song_shards(root / "shards", midi)
+    return shards, midi
+
+
+@pytest.mark.slow
+def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
+    shards, midi = song
+    run = tmp_path / "run"
+    train(TrainConfig(dataset=str(shards), out=str(run), epochs=1, batch_size=16, threads=1,
+                      val_fraction=0.0),
+          PolicyConfig(down_dims=(32, 64), cond_embed_dim=32, step_embed_dim=16, ddim_steps=4),
+          progress=False)
+    result = evaluate(run, shards, oracle="local")
+    out = json.loads((run / "eval" / "eval.json").read_text())
+    assert out == json.loads(json.dumps(result))
+    (row,) = out["songs"]
+    assert row["song"] == "two-second"
+    assert row["steps"] >= 38  # 2 s at 20 Hz (plus robopianist's buffer)
+    for method in ("policy", "nominal"):
+        for m in ("precision", "recall", "f1", "onset_f1"):
+            assert 0.0 <= row[method][m] <= 1.0
+        assert set(out["mean"][method]) == {"precision", "recall", "f1", "onset_f1"}
+    chunks = row["timing"]["chunks"]
+    assert chunks == int(np.ceil(row["steps"] / 8))  # receding horizon, Ta = 8 of Tp = 16
+    md = (run / "eval" / "eval.md").read_text()
+    assert "| IK nominal |" in md and "| Residual DDIM policy |" in md
+    assert md == markdown_table(out)
+    if "rewards" in row:
+        assert {"policy", "nominal"} <= set(row["rewards"])
+
+    # The nominal rollout equals RoboPianist's own replay of the episode's nominal.
+    from pandora_data.robot.env import replay
+
+    ep = open_shards(shards).episode(0)
+    ref = replay(ep["action.nominal"], midi)
+    for m in ("precision", "recall", "f1", "onset_f1"):
+        assert row["nominal"][m] == pytest.approx(ref.metrics[m])
+
+    with pytest.raises(PandoraError, match="not in the dataset"):
+        evaluate(run, shards, songs=["nope"])
+    with pytest.raises(PandoraError, match="residual"):
+        evaluate(run, shards, no_residual=True)
+
+
+def test_episode_midi_and_song_env_observations(song, tmp_path: Path) -> None:
+    shards, midi = song
+    reader = open_shards(shards)
+    path = episode_midi(reader.episode_meta(0), tmp_path)
+    assert path.read_bytes() == midi.read_bytes()
+    env = SongEnv(path)
+    ep = reader.episode(0)
+    res = rollout(env, ep["action.nominal"])
+    # The env's observations are the shard's: the first state/goal match the episode's.
+    obs = env.reset()
+    assert np.allclose(obs["observation.state"], ep["observation.state"][0], atol=1e-5)
+    assert np.array_equal(obs["observation.goal"], ep["observation.goal"][0])
+    assert res.steps == env.num_steps == len(ep["action"])
+    with pytest.raises(PandoraError, match="carries no MIDI"):
+        episode_midi({"song_id": "x", "meta": {}}, tmp_path)
