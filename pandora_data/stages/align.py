@@ -19,7 +19,9 @@ planned entirely.
 Options: ``align.dt`` (control step, s), ``align.audio_reference`` ("synth" | "notes"),
 ``align.drift`` (bool), ``align.max_offset_s`` (search radius around 0, s; default: any overlap),
 ``align.fix_octaves`` ("auto": fold up to 5 % stray notes into A0..C8 | true | false),
-``align.disagree_s`` (warning threshold, s).
+``align.disagree_s`` (warning threshold, s), ``align.octave_search`` (bool, default true: with
+fingertips and no manifest transpose/offset, try the MIDI an octave down/up and keep a shift that
+puts clearly more fingertips on sounding keys).
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ _DRIFT_SEARCH_S = 0.3
 _DRIFT_MIN_WINDOWS = 3
 _DRIFT_MIN_CONF = 0.2
 SOURCE_VIDEO, SOURCE_PLANNER = 0, 1
+_OCTAVE_SHIFTS = (0, -1, 1)
+_OCTAVE_GAIN = 1.5  # an octave shift must explain this many times more fingertip-on-key time
 
 
 def _flag(v: Any) -> bool:
@@ -72,6 +76,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "drift": _flag(ctx.opt("align.drift", False)),
         "max_offset_s": ctx.opt("align.max_offset_s"),
         "fix_octaves": str(ctx.opt("align.fix_octaves", "auto")),
+        "octave_search": _flag(ctx.opt("align.octave_search", True)),
     }
 
 
@@ -79,8 +84,9 @@ def _outputs(ctx: StageContext) -> list[Path]:
     return [ctx.wd.aligned_midi, ctx.wd.notes, ctx.wd.trajectory]
 
 
-def _load(ctx: StageContext) -> MidiSong:
-    path, tr = ctx.wd.midi, ctx.song.transpose
+def _load(ctx: StageContext, transpose: int | None = None) -> MidiSong:
+    path = ctx.wd.midi
+    tr = ctx.song.transpose if transpose is None else transpose
     mode = str(ctx.opt("align.fix_octaves", "auto")).lower()
     if mode in ("true", "1", "yes"):
         fix = True
@@ -105,7 +111,7 @@ def _load(ctx: StageContext) -> MidiSong:
     else:
         raise PandoraError(f"option align.fix_octaves={mode!r}: use auto, true or false")
     song = load_midi(path, transpose=tr, fix_octaves=fix)
-    if song.octave_fixed:
+    if song.octave_fixed and transpose is None:
         ctx.log(f"align: {ctx.song.id}: moved {song.octave_fixed} out-of-range note(s) by whole "
                 "octaves into A0..C8 (set `transpose` in the manifest to shift the whole song)")
     return song
@@ -143,6 +149,33 @@ def _video_span(ctx: StageContext, tips, audio: np.ndarray | None) -> tuple[floa
     except Exception:  # noqa: BLE001 - an unreadable video was fetch's/track's problem to report
         return None
     return None
+
+
+def octave_search(ctx: StageContext, song: MidiSong, tips) -> tuple[MidiSong, int, dict]:
+    """Tries the MIDI one octave down/up against the fingertips; keeps a clearly better shift.
+
+    Transcribed MIDI files are often an octave off (octave naming conventions differ); the keys
+    the fingers are on tell which octave was played.
+    """
+    covers: dict[str, float] = {}
+    songs: dict[int, MidiSong] = {0: song}
+    for shift in _OCTAVE_SHIFTS:
+        cand = song
+        if shift:
+            try:
+                cand = _load(ctx, transpose=shift)
+            except PandoraError:
+                continue
+        try:
+            covers[str(shift)] = fing.visual_offset(cand, *tips).cover
+        except PandoraError:
+            continue
+        songs[shift] = cand
+    base = covers.get("0", 0.0)
+    best = max(covers, key=covers.get) if covers else "0"
+    if best != "0" and covers[best] >= _OCTAVE_GAIN * max(base, 1e-6):
+        return songs[int(best)], int(best), covers
+    return song, 0, covers
 
 
 def _estimate(ctx: StageContext, song: MidiSong, audio, tips, warnings: list[str]
@@ -205,8 +238,16 @@ def run(ctx: StageContext) -> dict[str, Any]:
             audio = None  # silent track: nothing to align on
     tips = _fingertips(ctx)
     warnings: list[str] = []
+    auto_shift, covers = 0, {}
+    if (tips is not None and song_rec.transpose == 0 and song_rec.offset_s is None
+            and _flag(ctx.opt("align.octave_search", True))):
+        song, auto_shift, covers = octave_search(ctx, song, tips)
+        if auto_shift:
+            warnings.append(f"the MIDI matches the fingertips {auto_shift:+d} octave(s) away; "
+                            f"transposed it (set `transpose = {auto_shift}` to make it explicit)")
     report: dict[str, Any] = {"transposition_semitones": song.transpose,
-                              "octave_fixed_notes": song.octave_fixed}
+                              "octave_fixed_notes": song.octave_fixed,
+                              "octave_shift_auto": auto_shift, "octave_search_cover": covers}
     drift, n_drift = 0.0, 0
     if song_rec.midi_only:
         offset, method, conf = 0.0, "none", 1.0

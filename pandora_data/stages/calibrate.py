@@ -27,7 +27,8 @@ import numpy as np
 
 from pandora_data import tables
 from pandora_data.errors import StageError
-from pandora_data.runner import StageContext, StageSpec
+from pandora_data.manifest import KeyboardOverride
+from pandora_data.runner import ProgressFn, StageContext, StageSpec
 from pandora_data.vision import frames as vframes
 from pandora_data.vision import keyboard as kb
 from pandora_data.workdir import atomic_path, write_json
@@ -70,7 +71,8 @@ def _outputs(ctx: StageContext) -> list[Path]:
 
 
 # -- frames ----------------------------------------------------------------------------------------
-def sample_frames(video: Path, n: int, progress=None) -> list[tuple[int, np.ndarray]]:
+def sample_frames(video: Path, n: int, progress: ProgressFn | None = None
+                  ) -> list[tuple[int, np.ndarray]]:
     """About ``n`` RGB frames spread evenly over the whole video: ``[(frame_index, rgb), ...]``.
 
     The stride comes from the header's duration and rate; if the header undercounts, the kept set
@@ -163,8 +165,9 @@ def _choose_frame(grays: list[np.ndarray], bg: np.ndarray, region: np.ndarray,
 
 # -- the stage -------------------------------------------------------------------------------------
 def calibrate_video(video: Path, midi_pitches: list[int] | None, hands: Path | None,
-                    samples: int = DEFAULT_SAMPLES, override=None,
-                    min_confidence: float = kb.DEFAULT_MIN_CONFIDENCE, progress=None
+                    samples: int = DEFAULT_SAMPLES, override: KeyboardOverride | None = None,
+                    min_confidence: float = kb.DEFAULT_MIN_CONFIDENCE,
+                    progress: ProgressFn | None = None
                     ) -> tuple[kb.KeyboardCalibration, int, np.ndarray, dict[str, Any]]:
     """Calibrates one video.
 
@@ -173,7 +176,7 @@ def calibrate_video(video: Path, midi_pitches: list[int] | None, hands: Path | N
         midi_pitches: the song's note pitches (octave choice), or None.
         hands: hands.parquet to mask tracked hands out of the median, or None.
         samples: frames to sample across the video.
-        override: a :class:`pandora_data.manifest.KeyboardOverride`, or None for detection.
+        override: the manifest's keyboard override, or None for detection.
         min_confidence: detections below this fail.
 
     Returns:

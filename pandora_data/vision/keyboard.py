@@ -57,6 +57,7 @@ _ROW_LENGTH_RATIO = 1.45  # max ratio of black-key lengths within one row
 _ROW_MAX_AXIS_DOT = 0.35  # |cos| between a key's long axis and the row direction
 _ROW_MAX_AXIS_SIN = 0.26  # |sin| of the angle between two keys' long axes (15 deg)
 MIN_BLACK_KEYS = 5  # one octave's worth: fewer cannot pin the 2-3 grouping
+_MIN_GROUPING = 0.6  # matched / (matched + missing + spurious) black keys of a plausible row
 _MATCH_TOL = 0.22  # 1-D fit: blob-to-key distance accepted, in white-key pitches
 _GROW_ITERS = 8  # match/refit rounds of the 1-D fit
 _QUAD_MIN_MATCHES = 8  # matches needed before the 1-D map may bend (degree 2)
@@ -86,7 +87,7 @@ _RES_CONF_PITCH = 0.25  # residual at which the residual confidence reaches 0
 _REG_CONF_CV = 0.15  # white-key width coefficient of variation at which regularity reaches 0
 DEFAULT_MIN_CONFIDENCE = 0.3
 _VIRTUAL_PITCHES = (-60, 190)  # pitch labels used before the octave is known
-_OVERRIDE_N_RANGE = (0.7, 1.3)  # white-key counts tried around the corners' aspect estimate
+_OVERRIDE_N_RANGE = (0.5, 2.0)  # white-key counts tried around the corners' aspect estimate
 _MIN_OVERRIDE_FEATURES = 5
 _NORM_PIANO_M = 0.5  # coordinate normalisation of the homography fit (m)
 
@@ -963,11 +964,12 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
     q = _rectifier(ends_f, ends_b, blobs.length[order])
     t = _apply(q, blobs.centre[order])[:, 0]
     fit = _fit_1d(t)
-    if fit.matched < MIN_BLACK_KEYS:
-        raise _fail(f"dark bars do not follow the black keys' 2-3 grouping "
-                    f"({fit.matched} matched)", 20 + fit.matched)
-    gaps = np.diff(t)
-    pitch_px = float(np.median(gaps)) * _model().octave_m / 12 / _model().pitch_m
+    if fit.matched < MIN_BLACK_KEYS or fit.grouping < _MIN_GROUPING:
+        raise _fail(f"dark bars do not follow the black keys' 2-3 grouping ({fit.matched} "
+                    f"matched, {fit.missing} missing, {fit.spurious} spurious)", 20 + fit.matched)
+    # white-key width in rectified px (about image px: the rectifier keeps the row's length)
+    y_mid = _real_black_y(int(np.median(fit.pitches[fit.pitches >= 0])))
+    pitch_px = float(np.polyval(np.polyder(fit.poly), y_mid)) * _model().pitch_m
     g = _initial_map(ends_f, blobs.centre[order], ends_b, fit.pitches, pitch_px)
     matched = fit.pitches[fit.pitches >= 0]
     core = int(np.median(matched))

@@ -186,6 +186,18 @@ def test_stage_with_video(tmp_path, nocturne, rendered):
     assert np.median(d) < 0.01
 
 
+def test_stage_octave_search(tmp_path, nocturne, rendered):
+    from dataclasses import replace
+
+    notes = nocturne.notes.copy()
+    notes["pitch"] += 12  # the pianist played an octave higher than the MIDI says
+    wd, song, _ = _video_song(tmp_path, replace(nocturne, notes=notes), rendered, "oct")
+    rep = run_stage("align", StageContext(song=song, wd=wd))
+    assert rep["octave_shift_auto"] == 1 and rep["transposition_semitones"] == 12
+    assert rep["notes_explained"] > 0.9
+    assert load_midi(wd.aligned_midi).pitch.min() == nocturne.pitch.min() + 12
+
+
 def test_stage_manual_override_and_disagreement(tmp_path, nocturne, rendered):
     wd, song, first = _video_song(tmp_path, nocturne, rendered, "man", offset_s=0.5)
     logs: list[str] = []
@@ -225,3 +237,31 @@ def test_real_clip_audio_method(clip, transpose):
     e = onsets.estimate_offset(audio, load_midi(mid, transpose=transpose))
     print(f"{clip}: audio offset {e.lag_s:.3f} s, confidence {e.confidence:.2f}")
     assert np.isfinite(e.lag_s)
+
+
+@pytest.mark.slow
+@pytest.mark.fixtures
+def test_real_clip_t13_visual_offset_and_fingering(tmp_path):
+    """Full front-end + align on the real clip; the dataset's note "30" / "0:0:2:1" reads as
+    30 fps, MIDI start at 0 h 0 min 2 s + 1 frame = 2.033 s of video."""
+    from pandora_data.runner import run_songs
+
+    wmv, mid = FIXTURES / "overhead_flipped_t13.wmv", FIXTURES / "overhead_flipped_t13.mid"
+    note = FIXTURES / "overhead_flipped_t13.offset.txt"
+    if not (wmv.exists() and mid.exists() and note.exists()):
+        pytest.skip("../shared/fixtures/piano absent")
+    fps_line, stamp = note.read_text().split()
+    h, m, s, f = (int(x) for x in stamp.split(":"))
+    dataset_offset = 3600 * h + 60 * m + s + f / float(fps_line)
+    song = Song(id="t13", midi=str(mid), video=str(wmv))
+    res = run_songs([song], tmp_path, ["fetch", "track", "calibrate", "depth", "align"],
+                    show_progress=False)
+    if not res[0].ok:
+        pytest.skip(f"video front-end could not run here: {res[0].error}")
+    rep = res[0].reports["align"]
+    print(f"t13: offset {rep['offset_s']:.3f} s ({rep['method']}, conf {rep['confidence']:.2f}), "
+          f"dataset {dataset_offset:.3f} s, notes_explained {rep['notes_explained']:.2f}, "
+          f"octave shift {rep['octave_shift_auto']}")
+    assert rep["octave_shift_auto"] == 1  # the MIDI is an octave low against the keys played
+    assert abs(rep["offset_s"] - dataset_offset) < 0.15
+    assert rep["notes_explained"] > 0.6

@@ -151,11 +151,12 @@ def test_no_keyboard_is_a_clear_error():
 
 
 def test_evenly_spaced_bars_are_not_black_keys():
-    # A picket fence: a row of alike dark bars without the 2-3 grouping.
-    img = np.full((H, W), 230, np.uint8)
+    # Like a keyboard's back half, but a row of evenly spaced bars lacks the 2-3 grouping.
+    img = np.full((H, W), 60, np.uint8)
+    cv2.rectangle(img, (30, 120), (610, 250), 230, -1)
     for u in range(40, 600, 16):
         cv2.rectangle(img, (u, 120), (u + 7, 200), 20, -1)
-    with pytest.raises(kb.KeyboardNotFound, match="grouping|implausible|white keys"):
+    with pytest.raises(kb.KeyboardNotFound, match="grouping"):
         kb.detect(img)
 
 
@@ -174,7 +175,7 @@ def test_override_from_exact_corners_reproduces_the_view():
 def test_override_counts_white_keys_from_the_image_not_the_aspect():
     # A strongly foreshortened view: the corners' aspect misjudges the key count, the keys don't.
     lo, hi = 48, 72
-    corners = [(60, 300), (580, 300), (560, 200), (80, 200)]
+    corners = [(60, 320), (580, 320), (560, 170), (80, 170)]
     g = view(lo, hi, corners)
     img = kb.render_model_keyboard(g, (W, H), (lo, hi))
     cal = kb.from_corners(img, corners, lo)
