@@ -162,6 +162,12 @@ def finetune(
     oracle: str = typer.Option("local", help="Oracle for the LLM term: none|local|http."),
     songs: str | None = typer.Option(None, help="Comma-separated song ids (default: all)."),
     iterations: int | None = typer.Option(None, help="Fine-tuning iterations."),
+    rollouts_per_iter: int | None = typer.Option(None, help="Rollouts per iteration."),
+    beta: float | None = typer.Option(None, help="Temperature of the exp(R/beta) weights."),
+    ddim_steps: int | None = typer.Option(None, help="DDIM steps of the rollouts."),
+    eta: float | None = typer.Option(None, help="DDIM eta of the (stochastic) rollouts."),
+    lr: float | None = typer.Option(None, help="Fine-tuning learning rate."),
+    audio: bool = typer.Option(True, help="Include the audio term (slower)."),
     seed: int = typer.Option(0, help="Random seed."),
     device: str = typer.Option("auto", help="auto, cpu, cuda."),
 ) -> None:
@@ -176,8 +182,11 @@ def finetune(
                               "oracle": oracle, "seed": seed, "device": device}
     if songs:
         kwargs["songs"] = [s.strip() for s in songs.split(",") if s.strip()]
-    if iterations is not None:
-        kwargs["iterations"] = iterations
+    optional = {"iterations": iterations, "rollouts_per_iter": rollouts_per_iter, "beta": beta,
+                "ddim_steps": ddim_steps, "eta": eta, "lr": lr}
+    kwargs |= {k: v for k, v in optional.items() if v is not None}
+    kwargs["audio"] = audio
+    kwargs["log"] = lambda m: _err.print(m, highlight=False)
     result = ft.run(**kwargs)
     if isinstance(result, dict):
         for key, value in result.items():

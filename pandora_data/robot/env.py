@@ -80,6 +80,7 @@ class ReplayResult:
         fingertips: (T, 10, 3) fingertip site positions, piano frame (m).
         metrics: precision, recall, f1 (RoboPianist's), onset_f1 (+ onset counts).
         steps_per_s: simulated control steps per wall-clock second.
+        actions: (T, 45) the actions actually applied (after clipping / the controller).
     """
 
     key_states: np.ndarray
@@ -92,6 +93,7 @@ class ReplayResult:
     fingertips: np.ndarray
     metrics: dict = field(default_factory=dict)
     steps_per_s: float = 0.0
+    actions: np.ndarray | None = None
 
 
 def _joints(env, physics) -> np.ndarray:
@@ -101,7 +103,7 @@ def _joints(env, physics) -> np.ndarray:
 
 
 def replay(actions: np.ndarray, midi_path: Path | str, env=None,
-           control_timestep: float = _CONTROL_TIMESTEP_S) -> ReplayResult:
+           control_timestep: float = _CONTROL_TIMESTEP_S, controller=None) -> ReplayResult:
     """Plays ``actions`` in RoboPianist's physics and records the outcome.
 
     Args:
@@ -110,6 +112,9 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
         midi_path: the MIDI the task plays (episode time).
         env: an environment from :func:`make_env` to reuse (it is reset), or None.
         control_timestep: seconds per step when building a new env.
+        controller: optional closed-loop corrector with ``act(k, action, env) -> action``
+            (called before step k with the planned action; returns the one to apply) and
+            ``observe(k, env)`` (called after step k). None replays ``actions`` open loop.
     """
     env = env or make_env(midi_path, control_timestep=control_timestep)
     task = env.task
@@ -124,9 +129,12 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
     ts = env.reset()
     physics = env.physics
     sites_r, sites_l = task.right_hand.fingertip_sites, task.left_hand.fingertip_sites
-    keys, sus, goal, window, joints, before, piano_b, tips = ([] for _ in range(8))
+    keys, sus, goal, window, joints, before, piano_b, tips, applied = ([] for _ in range(9))
     t0 = time.perf_counter()
-    for a in actions:
+    for k, a in enumerate(actions):
+        if controller is not None:
+            a = np.clip(controller.act(k, a, env), spec.minimum, spec.maximum)
+        applied.append(a)
         obs = ts.observation
         g = np.asarray(obs["goal"]).reshape(-1, GOAL_DIM)
         window.append(g)
@@ -138,6 +146,8 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
         sus.append(bool(task.piano.sustain_activation[0]))
         joints.append(_joints(env, physics))
         tips.append(np.concatenate([physics.bind(sites_r).xpos, physics.bind(sites_l).xpos]))
+        if controller is not None:
+            controller.observe(k, env)
         if ts.last():
             break
     dt = time.perf_counter() - t0
@@ -151,6 +161,7 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
         piano_before=np.array(piano_b, dtype=np.float32),
         fingertips=np.array(tips, dtype=np.float32),
         steps_per_s=len(keys) / dt if dt > 0 else 0.0,
+        actions=np.array(applied, dtype=np.float32),
     )
     res.metrics = episode_metrics(res.key_states, res.goal)
     return res

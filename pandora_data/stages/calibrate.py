@@ -13,8 +13,10 @@ outlines and C-key labels drawn on the least-occluded sampled frame).
 
 Report keys: ``homography``, ``pitch_range``, ``residual_px``, ``confidence`` (public contract),
 plus ``method``, ``frames_used``, ``frame_index``, ``white_keys``, ``black_keys``,
-``player_side``, ``image_size``, ``hands_masked``, ``octave_ambiguous``, ``octave_candidates``
-and ``detection`` (detector figures).
+``player_side``, ``image_size``, ``hands_masked``, ``octave_ambiguous`` (the image and the MIDI
+together do not settle the octave: align should check it), ``octave_source`` ("image", "midi",
+"guess" or "override"), ``octave_candidates`` (placements inside A0..C8 with their MIDI coverage,
+best first) and ``detection`` (detector figures).
 """
 
 from __future__ import annotations
@@ -230,6 +232,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     details = dict(cal.details)
     cands = details.pop("octave_candidates", [])
     ambiguous = bool(details.pop("octave_ambiguous", False))
+    source = details.pop("octave_source", "override" if cal.method == "override" else None)
     return {
         "homography": doc["homography"],
         "pitch_range": doc["pitch_range"],
@@ -242,6 +245,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "player_side": cal.player_side,
         "image_size": doc["image_size"],
         "octave_ambiguous": ambiguous,
+        "octave_source": source,
         "octave_candidates": cands,
         "midi_notes": len(pitches) if pitches is not None else None,
         **extra,

@@ -18,6 +18,7 @@ fetching the same URL again is a no-op while the outputs exist (``--force`` re-d
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -381,6 +382,9 @@ def fetch_video(source: str, wd: SongDir, max_height: int, timeout_s: float, ret
             _copy_local(src, dest)
             info = _local_info(src, vinfo)
             kind = "path"
+    with contextlib.suppress(OSError):  # leave no empty scratch folders behind
+        scratch.rmdir()
+        scratch.parent.rmdir()
     _remove_other_videos(wd, dest)
     audio: dict[str, Any] | None = None
     if vinfo.has_audio:

@@ -10,6 +10,11 @@ Options: ``track.model`` (a .task), ``track.jobs`` (contiguous video segments de
 processes, each with its own landmarker, then labelled as one sequence), ``track.max_gap_frames``
 (5), ``track.smooth`` (True), ``track.min_cutoff`` (Hz), ``track.beta``, ``track.palm_facing_camera``
 (False: on a piano the camera sees the backs of the hands), ``track.min_confidence`` (0.5).
+
+Report (public keys): ``frames`` (decoded frames), ``frames_with_hands`` ("0"/"1"/"2" -> frames
+with that many hands detected), ``fps`` (frames processed per second over the whole stage); also
+``frames_with_hands_present`` (after gap filling), ``model``, ``gaps`` per side, ``assignment``
+(tracklets, duplicates dropped, ...), ``smoothing`` (One-Euro parameters or None), ``detect_fps``.
 """
 
 from __future__ import annotations
@@ -341,7 +346,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
                          "video where the pianist's hands are visible")
     smoothing = _smoothing(ctx)
     res = label_tracks(raw, p["max_gap_frames"], smoothing, p["palm_facing_camera"])
-    fps_video = float(n / (raw.timestamp[-1] - raw.timestamp[0])) if n > 1 else info.fps
+    span = float(raw.timestamp[-1] - raw.timestamp[0]) if n > 1 else 0.0
+    fps_video = (n - 1) / span if span > 0 else info.fps
     meta = {"width": raw.width, "height": raw.height, "fps": fps_video, "model": model.report(),
             "smoothing": smoothing.as_dict() if smoothing else None,
             "absent": "NaN landmarks, score 0"}

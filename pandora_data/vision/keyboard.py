@@ -86,6 +86,10 @@ _MAX_RESIDUAL_PITCH = 0.3  # residual beyond this fraction of a white key's widt
 _RES_CONF_PITCH = 0.25  # residual at which the residual confidence reaches 0
 _REG_CONF_CV = 0.15  # white-key width coefficient of variation at which regularity reaches 0
 DEFAULT_MIN_CONFIDENCE = 0.3
+# The MIDI settles a partial keyboard's octave when the best placement holds nearly all its notes
+# and leads the next one clearly (a MIDI an octave off its video fails the first test).
+_OCTAVE_MIN_COVERAGE = 0.9
+_OCTAVE_MARGIN = 0.1
 _VIRTUAL_PITCHES = (-60, 190)  # pitch labels used before the octave is known
 _OVERRIDE_N_RANGE = (0.5, 2.0)  # white-key counts tried around the corners' aspect estimate
 _MIN_OVERRIDE_FEATURES = 5
@@ -878,6 +882,26 @@ def _octave_candidates(lo: int, hi: int, midi_pitches: Sequence[int] | None
     return out
 
 
+def _octave_verdict(cands: list[dict[str, Any]], midi_pitches: Sequence[int] | None
+                    ) -> dict[str, Any]:
+    """How the octave was decided: "image" (one placement fits), "midi" (the MIDI's pitches
+    favour one clearly), else "guess" -- then ``octave_ambiguous`` is True, for align to settle
+    from fingertip/onset agreement. Without MIDI the placement nearest the keyboard's middle is
+    the guess."""
+    if len(cands) == 1:
+        source = "image"
+    elif (midi_pitches and cands[0]["midi_coverage"] >= _OCTAVE_MIN_COVERAGE
+          and cands[0]["midi_coverage"] - cands[1]["midi_coverage"] >= _OCTAVE_MARGIN):
+        source = "midi"
+    else:
+        source = "guess"
+    return {"octave_source": source, "octave_ambiguous": source == "guess"}
+
+
+def _public(cands: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in c.items() if k != "shift"} for c in cands]
+
+
 def _shift_g(g: np.ndarray, dy: float) -> np.ndarray:
     """G' such that G'(x, y + dy) = G(x, y)."""
     t = np.array([[1.0, 0, 0], [0, 1.0, -dy], [0, 0, 1.0]])
@@ -978,6 +1002,8 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
         raise _fail("white keys are not where the black keys put them", 35)
     ref = _refine(gray, g, lo, hi, white, black, iters=2)
     vlo, vhi = _walk(gray, ref.g, core, white, black)
+    if len(_white_pitches(vlo, vhi)) < _MIN_VISIBLE_WHITE:
+        raise _fail("white keys are not where the fitted homography puts them", 36)
     cands = _octave_candidates(vlo, vhi, midi_pitches)
     if not cands:
         raise _fail(f"{vhi - vlo + 1} keys seen: more than a piano has", 40)
@@ -1013,17 +1039,16 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
     details = {
         "blackhat_kernel": kernel,
         "black_keys_detected": int(len(row)),
-        "black_keys_matched": fit.matched,
+        "black_keys_matched": int(((matched + shift >= plo) & (matched + shift <= phi)).sum()),
         "black_keys_missing": fit.missing,
         "dark_bars_spurious": fit.spurious,
         "features": int(len(ref.features.model)),
         "feature_inliers": int(ref.inliers.sum()),
         "white_key_px": round(ref.pitch_px, 3),
-        "white_width_cv": round(cv_w, 4),
+        "white_width_excess_cv": round(cv_w, 4),
         "confidence_parts": {k: round(v, 4) for k, v in parts.items()},
-        "octave_candidates": cands,
-        "octave_ambiguous": len(cands) > 1 and cands[1]["midi_coverage"] >= cands[0][
-            "midi_coverage"],
+        "octave_candidates": _public(cands),
+        **_octave_verdict(cands, midi_pitches),
         "white_level": round(white, 1),
         "black_level": round(black, 1),
     }

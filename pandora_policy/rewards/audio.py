@@ -13,10 +13,14 @@ feature vector concatenates
   (A0..C8), unit-normalised -- octave-sensitive, and an octave error still shares harmonics;
 * a chroma profile: the pitch profile folded to 12 pitch classes, unit-normalised -- an octave
   error keeps it, wrong notes do not;
-* an onset profile: positive spectral flux per sub-block, scaled by the target's loudest flux --
+* an onset profile: positive spectral flux per sub-block, scaled by the peak flux of the two signals --
   notes struck at the right moments;
 * an energy envelope: frame log-energy per sub-block mapped to [0, 1] from a dB floor -- sound
   where sound belongs, and the part that puts wrong notes above silence.
+
+Timing tolerance: a performed window may slide up to 0.15 s against the target's window, at a
+cost linear in the lag, and the best lag counts -- so notes a control step or two late lose a
+little (strictly less than exact), far less than any pitch error.
 
 The similarity is silence-aware: a window silent in both signals scores 1 (cosine) / 0 (distance),
 a window silent in only one gets the cosine 0 and the full distance. Two scores per window are
@@ -65,8 +69,9 @@ _PIANO_PROGRAM = 0  # GM Acoustic Grand Piano.
 # note to about -25 dBFS, the level of the numpy synth.
 _FLUIDSYNTH_GAIN = 1.0 / 2048.0
 
-# Feature-group weights: the timing/energy groups weigh as much as the pitch groups together, so
-# that wrong-but-timely notes stay closer to the target than silence under the squared distance.
+# Feature-group weights (tuned on random melodies with both synths): the onset and energy groups
+# carry enough weight that wrong-but-timely notes stay closer to the target than silence under
+# the squared distance, while the pitch and chroma groups keep pitch errors below timing errors.
 _W_PITCH = 1.0
 _W_CHROMA = 1.0
 _W_ONSET = 0.6

@@ -278,3 +278,26 @@ def test_real_scarlatti_clip():
     assert len(cal.details["octave_candidates"]) == 1
     assert cal.residual_px < 0.6 and cal.confidence > 0.5
     _check_keys_against_image(video, cal)
+
+
+@pytest.mark.parametrize("u0, u1", [(150, 450), (300, 640)])
+def test_real_clip_cropped_to_part_of_the_keyboard(u0, u1):
+    # Only part of the keyboard in view: the pitch classes come from the 2-3 grouping, and the
+    # octave is a choice the report flags (this clip's MIDI sits partly an octave low).
+    video = _real("overhead_flipped_t13.wmv")
+    frames = calibrate.sample_frames(video, 12)
+    bg = kb.background([kb.to_gray(f) for _, f in frames])
+    full = kb.detect(bg)
+    pitches = calibrate._midi_pitches(video.with_suffix(".mid"))
+    part = kb.detect(np.ascontiguousarray(bg[:, u0:u1]), pitches)
+    assert len(part.details["octave_candidates"]) > 1
+    assert part.details["octave_source"] in ("midi", "guess")
+    geo = piano.geometry()
+    m = kb._model()
+    for k in part.keys:
+        if k.black:
+            continue
+        u, v = part.to_image(np.array([0.5 * (m.black_front + m.white_front), kb._key_y(k.pitch)]))
+        key_full = geo.key_at(*full.to_piano(np.array([u + u0, v])))
+        assert key_full is not None
+        assert (piano.key_to_pitch(key_full) - k.pitch) % 12 == 0

@@ -83,12 +83,14 @@ def test_partial_keyboard_under_perspective_with_hands(partial_background):
     assert len(cands) > 1 and cands[0]["pitch_range"] == [lo, hi]
     assert cands[0]["midi_coverage"] == 1.0 > cands[1]["midi_coverage"]
     assert cal.details["octave_ambiguous"] is False
+    assert cal.details["octave_source"] == "midi"
 
 
 def test_partial_keyboard_without_midi_is_flagged_ambiguous(partial_background):
     bg, _ = partial_background
     cal = kb.detect(bg, midi_pitches=None)
     assert cal.details["octave_ambiguous"] is True
+    assert cal.details["octave_source"] == "guess"
     # pitch classes are still right whatever octave was picked
     assert (cal.pitch_range[0] - PARTIAL[0]) % 12 == 0
 
@@ -104,6 +106,7 @@ def test_full_keyboard_rotated_180():
     assert (cal.n_white, cal.n_black) == (52, 36)
     assert cal.details["octave_candidates"][0]["pitch_range"] == [21, 108]
     assert len(cal.details["octave_candidates"]) == 1  # all 88 keys: no octave choice left
+    assert cal.details["octave_source"] == "image"
     leftmost = min(cal.keys, key=lambda k: k.polygon_px[:, 0].mean())
     assert leftmost.pitch == hi
     assert max_px_error(cal, g, lo, hi) < 0.6

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pandora_data.errors import PandoraError
 from pandora_policy.rewards import audio as A
 
 DT = 0.05
@@ -72,7 +73,7 @@ def test_fallback_synth_named_when_fluidsynth_missing(monkeypatch):
     score = A.audio_reward(roll, roll, DT)  # synth="auto"
     assert score.synth == "numpy"
     assert score.to_dict()["synth"] == "numpy"
-    with pytest.raises(Exception, match="libfluidsynth"):
+    with pytest.raises(PandoraError, match="libfluidsynth"):
         A.render(A.roll_to_midi(roll, DT), 1.0, "fluidsynth")
 
 
