@@ -269,11 +269,13 @@ class HandsIK:
             q[self._ty_qpos[h]] = self._rest_tip_centre[h, 0] - centre[0]
         return q
 
-    def solve(self, targets: np.ndarray) -> tuple[np.ndarray, int]:
+    def solve(self, targets: np.ndarray, weights: np.ndarray | None = None
+              ) -> tuple[np.ndarray, int]:
         """Moves the warm-started configuration toward one step's targets.
 
         Args:
             targets: (10, 3) fingertip targets (m); NaN rows are ignored (no target).
+            weights: optional (10,) relative weight of each fingertip target (default 1).
 
         Returns:
             (qpos copy, iterations used).
@@ -284,6 +286,7 @@ class HandsIK:
         tasks: list[mink.Task] = [self.posture_task, self.coupling_task]
         for i, task in enumerate(self.frame_tasks):
             if active[i]:
+                task.set_position_cost(1.0 if weights is None else float(weights[i]))
                 task.set_target(mink.SE3.from_translation(targets[i]))
                 tasks.append(task)
         dt_iter = _DT_S / opts.max_iters  # the velocity limits then bound the whole step
@@ -303,7 +306,7 @@ class HandsIK:
         return self.configuration.q.copy(), iters
 
     def solve_trajectory(self, targets: np.ndarray, q0: np.ndarray | None = None,
-                         progress=None) -> IKResult:
+                         progress=None, weights: np.ndarray | None = None) -> IKResult:
         """Solves every step in order, each warm-started from the previous one.
 
         Args:
@@ -311,6 +314,7 @@ class HandsIK:
             q0: initial configuration (default: rest pose, then the first step solved from it
                 with extra iterations so the episode does not start mid-motion).
             progress: optional ``progress(n_done)`` callback.
+            weights: optional (T, 10) per-step fingertip weights (see :meth:`solve`).
         """
         t = len(targets)
         nq = self.scene.model.nq
@@ -319,9 +323,9 @@ class HandsIK:
         self.reset(q0)
         if t and q0 is None:
             for _ in range(4):  # settle onto the first targets before timing matters
-                self.solve(targets[0])
+                self.solve(targets[0], None if weights is None else weights[0])
         for k in range(t):
-            q, iters = self.solve(targets[k])
+            q, iters = self.solve(targets[k], None if weights is None else weights[k])
             out.qpos[k] = q
             out.iterations[k] = iters
             out.achieved[k] = self.fingertips()

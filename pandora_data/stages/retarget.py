@@ -29,16 +29,25 @@ from pandora_data.errors import StageError
 from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
-_DEFAULT_CLEARANCE_M = 0.015
+_DEFAULT_CLEARANCE_M = 0.045  # hovering fingertips this far above the keys under them
 _DEFAULT_PASSES = 3
 _DEFAULT_LEAD_STEPS = 1
-_DEEPER_M = 0.005  # per pass, extra depth for a finger that missed its note
-_MAX_EXTRA_DEPTH_M = 0.005
-_LIFT_M = 0.01  # per pass, extra height for a finger that pressed a wrong key
+_DEFAULT_FOREARM_KI = 0.3  # per step, share of the forearm's tracking error added to its command
+_MAX_INTEGRAL_M = 0.03
+_DEEPER_M = 0.004  # per pass, extra depth for a finger that missed its note
+_MAX_EXTRA_DEPTH_M = 0.008
+_MAX_LEAD = 2
+_LIFT_M = 0.015  # per pass, extra height for a finger that pressed a wrong key
+_LIFT_BEFORE_STEPS = 2  # ... starting this many steps before the wrong press
+_SHIFT_M = 0.003  # per pass, y nudge of a pressing finger off a neighbouring key
+_ONLINE_LIFT_M = 0.02  # within a pass: lift a finger touching a key it must not play
+_ONLINE_SHIFT_M = 0.003
+_ONLINE_DEEPER_M = 0.004  # within a pass: press deeper while the key is not yet down
 _RELEASE_M = 0.006  # above the key top between two strikes of the same key
 _ONSET_TOLERANCE_STEPS = 1
-_ILC_GAIN = 0.8
-_ILC_SHIFT = 1
+_W_ONSET, _W_HELD, _W_HOVER = 4.0, 1.0, 0.1  # IK weights of fingertip targets
+_ONSET_WEIGHT_STEPS = 2
+_FOREARM_ACTIONS = np.array([20, 21, 42, 43])  # forearm_tx, forearm_ty of each hand
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
 
@@ -58,6 +67,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "correction_passes": int(ctx.opt("retarget.correction_passes", _DEFAULT_PASSES)),
         "hand_scale": float(ctx.opt("retarget.hand_scale", 1.0)),
         "lead_steps": int(ctx.opt("retarget.lead_steps", _DEFAULT_LEAD_STEPS)),
+        "forearm_ki": float(ctx.opt("retarget.forearm_ki", _DEFAULT_FOREARM_KI)),
         "min_hand_gap_m": float(ctx.opt("retarget.min_hand_gap_m", 0.12)),
     }
 
@@ -105,70 +115,47 @@ class _Retargeter:
         self.replay_s = 0.0
         self.ik_frames = 0
         self.ik_iters = 0
+        self.online_s = 0.0
 
-    def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str):
+    def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str, weights=None):
         from pandora_data.robot.action import lead_compensate, qpos_to_action
 
         n = len(targets)
         self.ctx.progress(desc, n, 0)
         t0 = time.perf_counter()
-        res = self.ik.solve_trajectory(targets, progress=None)
+        res = self.ik.solve_trajectory(targets, weights=weights)
         self.ctx.progress(desc, n, n)
         self.ik_s += time.perf_counter() - t0
         self.ik_frames += n
         self.ik_iters += int(res.iterations.sum())
-        act = lead_compensate(qpos_to_action(res.qpos, sustain), schema.CONTROL_TIMESTEP_S)
+        # The episode starts from RoboPianist's zero pose: the feed-forward sees that first
+        # sample, so the first steps are commanded hard enough to get there in time.
+        start = qpos_to_action(np.zeros(self.ik.scene.model.nq), sustain[:1])[None]
+        act = np.concatenate([start, qpos_to_action(res.qpos, sustain)])
+        act = lead_compensate(act, schema.CONTROL_TIMESTEP_S)[1:]
         return act, res
 
-    def replay(self, actions: np.ndarray):
+    def replay(self, actions: np.ndarray, controller=None):
         from pandora_data.robot.env import replay
 
         t0 = time.perf_counter()
-        rep = replay(actions, self.midi, env=self.env)
+        rep = replay(actions, self.midi, env=self.env, controller=controller)
         self.replay_s += time.perf_counter() - t0
         return rep
 
 
-def _correct(depth: np.ndarray, lift: np.ndarray, kof: np.ndarray, rep, goal: np.ndarray,
-             lead: np.ndarray) -> int:
-    """Updates per-step depth / lift / lead from one replay; returns how many notes were missed."""
-    from pandora_data.metrics import _onsets
+def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
+    """Robot targets for the corrected expert: led press schedule, releases, per-note leads.
 
-    true = goal[:, :schema.NUM_KEYS] > 0.5
-    pred = rep.key_states
-    n = len(pred)
-    key_down = np.zeros_like(pred)
-    key_down[_onsets(pred)[:, 0], _onsets(pred)[:, 1]] = True
-    missed = 0
-    for t, k in _onsets(true):
-        lo, hi = max(t - _ONSET_TOLERANCE_STEPS, 0), min(t + _ONSET_TOLERANCE_STEPS + 1, n)
-        if key_down[lo:hi, k].any():
-            continue
-        missed += 1
-        fingers = np.nonzero(kof[t] == k)[0]
-        end = t
-        while end < n and true[end, k]:
-            end += 1
-        for f in fingers:
-            depth[t:end, f] = np.minimum(depth[t:end, f] + _DEEPER_M,
-                                         depth[t:end, f].min() + _MAX_EXTRA_DEPTH_M)
-            lead[t, f] += 1
-    # Wrong keys: lift the finger whose simulated tip was nearest that key.
-    from pandora_data.piano import geometry
+    Args:
+        depth: (T, 10) press depth below the key top per step and finger (m).
+        lift: (T, 10) extra height for a hovering finger (m), learnt from wrong presses.
+        lead: (T, 10) extra steps of lead for the press that starts at that step.
+        shift: (T, 10) y offset of a pressing finger (m), away from a neighbour it brushed.
 
-    g = geometry()
-    for t, k in _onsets(pred):
-        if true[max(t - 1, 0):t + 2, k].any():
-            continue
-        d = np.linalg.norm(rep.fingertips[t, :, :2] - g.center[k, :2], axis=1)
-        f = int(np.argmin(d))
-        if kof[t, f] != k:
-            lift[max(t - 1, 0):t + 1, f] += _LIFT_M
-    return missed
-
-
-def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, params):
-    """Robot targets for the corrected expert: led press schedule, releases, per-note leads."""
+    Returns:
+        (targets (T, 10, 3), led key_of_finger (T, 10)).
+    """
     base = params["lead_steps"]
     led = _led(kof, base)
     depth = _led_values(depth, base)
@@ -186,6 +173,7 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, params):
                                    hand_scale=params["hand_scale"])
     hover = led < 0
     targets[..., 2] += np.where(hover, lift, 0.0)
+    targets[..., 1] += np.where(hover, 0.0, shift)
     # A re-struck key: in the one-step gap lift just off the key instead of flying to hover.
     from pandora_data.piano import geometry
 
@@ -210,37 +198,174 @@ def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
     return out
 
 
-def _arm_actions() -> np.ndarray:
-    """Action indices of the slow, contact-free servos: forearm tx, ty and wrist, both hands."""
-    per_hand = np.array([0, 1, 20, 21])  # A_WRJ2, A_WRJ1, forearm_tx, forearm_ty
-    return np.concatenate([per_hand, per_hand + schema.HAND_ACTIONS])
+def _finger_weights(led: np.ndarray) -> np.ndarray:
+    """(T, 10) IK weight per finger: a press about to start counts most, hovering least."""
+    w = np.where(led >= 0, _W_HELD, _W_HOVER)
+    prev = np.full_like(led, -1)
+    prev[1:] = led[:-1]
+    starting = (led >= 0) & (led != prev)
+    for d in range(_ONSET_WEIGHT_STEPS):
+        w[:len(w) - d][starting[d:]] = _W_ONSET  # the steps right up to and at the onset
+    return w
 
 
-def _with_ilc(act: np.ndarray, ilc: np.ndarray) -> np.ndarray:
-    from pandora_data.robot.action import _action_map
-    from pandora_data.robot.scene import hands_scene
+class _ContactMap:
+    """Which finger (0-9) and which key (0-87) each geom of the env belongs to (-1 if none)."""
 
-    _, lo, hi = _action_map(hands_scene())
-    out = act.astype(np.float64) + ilc
-    out[:, :-1] = np.clip(out[:, :-1], lo, hi)
-    return out.astype(np.float32)
+    def __init__(self, env):
+        model = env.physics.model
+        self.finger = np.full(model.ngeom, -1, dtype=np.int64)
+        self.key = np.full(model.ngeom, -1, dtype=np.int64)
+        for g in range(model.ngeom):
+            body = model.body(model.geom_bodyid[g]).name
+            name = model.id2name(g, "geom") or ""
+            if "key_geom_" in name:
+                self.key[g] = int(name.rsplit("_", 1)[1])
+                continue
+            leaf = body.rsplit("/", 1)[-1]
+            for h, prefix in enumerate(("rh_", "lh_")):
+                if leaf.startswith(prefix):
+                    digit = _FINGER_OF_LINK.get(leaf[len(prefix):len(prefix) + 2])
+                    if digit is not None:
+                        self.finger[g] = 5 * h + digit
+
+    def touches(self, physics) -> list[tuple[int, int]]:
+        """(key, finger) pairs in contact now."""
+        out = []
+        con = physics.data.contact
+        for i in range(physics.data.ncon):
+            g1, g2 = con.geom1[i], con.geom2[i]
+            if self.key[g1] >= 0 and self.finger[g2] >= 0:
+                out.append((int(self.key[g1]), int(self.finger[g2])))
+            elif self.key[g2] >= 0 and self.finger[g1] >= 0:
+                out.append((int(self.key[g2]), int(self.finger[g1])))
+        return out
 
 
-def _update_ilc(ilc: np.ndarray, ik_qpos: np.ndarray, sim_joints: np.ndarray, scene) -> None:
-    """Iterative learning control on the arm servos: add the tracking error seen in replay.
+_FINGER_OF_LINK = {"th": 0, "ff": 1, "mf": 2, "rf": 3, "lf": 4}
 
-    The error of step t shows after the servo's lag, so it is applied ``_ILC_SHIFT`` steps
-    earlier; fingers are left out (their offset against a key is the press force we want).
+
+class _Expert:
+    """Closed-loop corrector around the planned expert action (RoboPianist ``replay`` hook).
+
+    Before step k it adds (a) an integral term on the forearm slides, whose position servos
+    (kp 300 N/m, critically damped) settle short of their target under the drag of fingers on
+    keys, and (b) an IK re-solve of step k's targets when the last step showed trouble: a finger
+    touching a key it must not play is lifted (or, when it presses a neighbour, pushed toward its
+    own key), a finger whose key is late going down is pressed deeper. After each step it records
+    those events so the next pass can act on them earlier.
     """
-    idx = _arm_actions()
-    want = ik_qpos[:, scene.qpos_of_state]  # (T, 52) in robopianist's joints_pos order
-    m = len(sim_joints)
-    # joints_pos order per hand: WRJ2, WRJ1, ..., forearm_tx, forearm_ty
-    cols = np.array([0, 1, 24, 25, 26, 27, 50, 51])
-    err = want[:m, cols] - sim_joints[:, cols]
-    shifted = np.zeros_like(err)
-    shifted[:m - _ILC_SHIFT] = err[_ILC_SHIFT:]
-    ilc[:m, idx] += _ILC_GAIN * shifted
+
+    def __init__(self, ik, targets, weights, led, goal, q_plan, env, cmap, params):
+        from pandora_data.robot.action import _action_map
+
+        self.ik, self.targets, self.weights, self.led = ik, targets, weights, led
+        self.goal = goal[:, :schema.NUM_KEYS] > 0.5
+        self.q_plan = q_plan
+        self.mat, self.lo, self.hi = _action_map(ik.scene)
+        self.cmap = cmap
+        self.ki = params["forearm_ki"]
+        n = len(targets)
+        self.integral = np.zeros(len(_FOREARM_ACTIONS))
+        self.want_arm = (q_plan @ self.mat.T)[:, _FOREARM_ACTIONS]
+        self.lift_next = np.zeros(schema.NUM_FINGERS)
+        self.deep_next = np.zeros(schema.NUM_FINGERS)
+        self.shift_next = np.zeros(schema.NUM_FINGERS)
+        self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+        self.resolves = 0
+        self._arm_joint = None
+
+    def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
+        a = np.array(a, dtype=np.float64)
+        a[_FOREARM_ACTIONS] += self.integral
+        if self.lift_next.any() or self.deep_next.any() or self.shift_next.any():
+            tg = self.targets[k].copy()
+            tg[:, 2] += self.lift_next - self.deep_next
+            tg[:, 1] += self.shift_next
+            self.ik.reset(self.q_plan[k])
+            q, _ = self.ik.solve(tg, weights=self.weights[k])
+            a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
+            self.resolves += 1
+        a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
+        return a
+
+    def observe(self, k: int, env) -> None:
+        from pandora_data.piano import geometry
+
+        task, physics = env.task, env.physics
+        lengths = np.concatenate([physics.bind(task.right_hand.actuators).length,
+                                  physics.bind(task.left_hand.actuators).length])
+        err = self.want_arm[k] - lengths[_FOREARM_ACTIONS]
+        self.integral = np.clip(self.integral + self.ki * err, -_MAX_INTEGRAL_M, _MAX_INTEGRAL_M)
+        n = len(self.goal)
+        nxt = min(k + 1, n - 1)
+        allowed = self.goal[k] | self.goal[nxt]
+        touches = self.cmap.touches(physics)
+        self.touch_log[k] = touches
+        lift = np.zeros(schema.NUM_FINGERS)
+        shift = np.zeros(schema.NUM_FINGERS)
+        g = geometry()
+        for key, f in touches:
+            mine = self.led[nxt, f]
+            if allowed[key] and mine in (key, -1):
+                continue
+            if key == mine:
+                continue
+            if mine >= 0:  # pressing its own key and brushing a neighbour: move off it
+                shift[f] = _ONLINE_SHIFT_M * np.sign(g.center[mine, 1] - g.center[key, 1])
+            else:
+                lift[f] = _ONLINE_LIFT_M
+        deep = np.zeros(schema.NUM_FINGERS)
+        active = task.piano.activation
+        for f in range(schema.NUM_FINGERS):
+            key = self.led[nxt, f]
+            if key >= 0 and self.goal[min(k, n - 1), key] and not active[key]:
+                deep[f] = _ONLINE_DEEPER_M
+        self.lift_next, self.shift_next, self.deep_next = lift, shift, deep
+
+
+def _learn(depth, lift, lead, shift, kof, rep, goal, touch_log) -> tuple[int, int]:
+    """Pass-to-pass corrections from one closed-loop replay; returns (missed, wrong) onsets."""
+    from pandora_data.metrics import _onsets
+    from pandora_data.piano import geometry
+
+    g = geometry()
+    true = goal[:, :schema.NUM_KEYS] > 0.5
+    pred = rep.key_states
+    n = len(pred)
+    ons = _onsets(pred)
+    key_down = np.zeros_like(pred)
+    key_down[ons[:, 0], ons[:, 1]] = True
+    missed = 0
+    for t, k in _onsets(true):
+        lo, hi = max(t - _ONSET_TOLERANCE_STEPS, 0), min(t + _ONSET_TOLERANCE_STEPS + 1, n)
+        if key_down[lo:hi, k].any():
+            continue
+        missed += 1
+        end = t
+        while end < n and true[end, k]:
+            end += 1
+        for f in np.nonzero(kof[t] == k)[0]:
+            depth[t:end, f] = np.minimum(depth[t:end, f] + _DEEPER_M,
+                                         depth[t:end, f].min() + _MAX_EXTRA_DEPTH_M)
+            lead[t, f] = min(lead[t, f] + 1, _MAX_LEAD)
+    wrong = 0
+    for t, k in ons:
+        if true[max(t - 1, 0):t + 2, k].any():
+            continue
+        wrong += 1
+        fingers = {f for s in range(max(t - 1, 0), t + 1) for kk, f in touch_log[s] if kk == k}
+        if not fingers:  # no recorded touch (pressed through another key): nearest fingertip
+            d = np.linalg.norm(rep.fingertips[t, :, :2] - g.center[k, :2], axis=1)
+            fingers = {int(np.argmin(d))}
+        for f in fingers:
+            lo = max(t - _LIFT_BEFORE_STEPS, 0)
+            mine = kof[t, f]
+            if mine >= 0 and mine != k:
+                shift[lo:t + 1, f] += _SHIFT_M * np.sign(g.center[mine, 1] - g.center[k, 1])
+            elif mine < 0:
+                lift[lo:t + 1, f] += _LIFT_M
+    return missed, wrong
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -273,25 +398,29 @@ def run(ctx: StageContext) -> dict[str, Any]:
 
     depth = np.full(kof.shape, params["press_depth_m"])
     lift = np.zeros(kof.shape)
+    shift = np.zeros(kof.shape)
     lead = np.zeros(kof.shape, dtype=np.int64)
+    cmap = _ContactMap(rt.env)
     best = None
     history = []
-    ilc = np.zeros((n, schema.ACTION_DIM))
     for p in range(params["correction_passes"] + 1):
-        targets, _led_kof = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead,
-                                            params)
-        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}")
-        act = _with_ilc(act, ilc)
-        rep = rt.replay(act)
-        history.append(_prf4(rep.metrics))
+        targets, led = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead, shift,
+                                       params)
+        weights = _finger_weights(led)
+        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", weights)
+        expert = _Expert(rt.ik, targets, weights, led, goal, res.qpos, rt.env, cmap, params)
+        t0 = time.perf_counter()
+        rep = rt.replay(act, controller=expert)
+        rt.online_s += time.perf_counter() - t0
+        missed, wrong = _learn(depth, lift, lead, shift, kof, rep, goal, expert.touch_log)
+        history.append({**_prf4(rep.metrics), "missed": missed, "wrong": wrong,
+                        "online_resolves": expert.resolves})
         ctx.log(f"retarget pass {p}: onset F1 {rep.metrics['onset_f1']:.3f}, "
-                f"F1 {rep.metrics['f1']:.3f}")
+                f"F1 {rep.metrics['f1']:.3f}, missed {missed}, wrong {wrong}")
         if best is None or rep.metrics["onset_f1"] > best[2].metrics["onset_f1"]:
-            best = (act, res, rep, targets, p)
-        if rep.metrics["onset_f1"] >= 1.0 or p == params["correction_passes"]:
+            best = (rep.actions, res, rep, targets, p)
+        if rep.metrics["onset_f1"] >= 1.0:
             break
-        _correct(depth, lift, kof, rep, goal, lead)
-        _update_ilc(ilc, res.qpos, rep.joints, rt.ik.scene)
     act, res, rep, targets, best_pass = best
 
     human = np.where(np.isnan(fingertips), res.achieved, fingertips)  # episode has no NaN

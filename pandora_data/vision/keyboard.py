@@ -11,8 +11,10 @@ frames, see :func:`background`) and needs no clicks:
    front ends (toward the player) and stops just past their back ends. That fixes the player's
    side and, for a camera above the keys looking down (image not mirrored), left and right.
 4. **Pitch classes.** The black-key centres, rectified with the quadrilateral their ends span, are
-   matched to the model's black keys by a 1-D scale + offset fit whose 2-3 grouping pins the
-   position within the octave (scored by matches minus missing and spurious keys).
+   matched to where a real keyboard's black keys sit (the octave's 12 semitones about evenly
+   spaced at the back) by a 1-D map grown from every neighbouring pair (linear, then quadratic
+   for perspective and lens bending), scored by matches minus missing and spurious keys: the
+   2-3 grouping pins the position within the octave. The matched keys give a first homography.
 5. **Homography.** A point-to-line least-squares fit (robust loss) of the piano->image homography
    to white-key features measured along 1-D search lines in the image: the dark gaps between white
    keys, the keys' front edge and back edge, all on the white-key-top plane.
