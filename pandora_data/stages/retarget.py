@@ -8,12 +8,17 @@ Two actions per step:
 
 * ``action.nominal``: IK on the raw human fingertips (only scaled to the robot hand), mapped to
   RoboPianist's action with the servo-lag feed-forward. No knowledge of the piano's physics.
-* ``action``: the corrected expert. Playing fingertips go exactly onto their keys at
-  ``retarget.press_depth_m`` below the key top, one step early (keys go down about a step after
-  the finger is commanded), the others ``retarget.clearance_m`` above the keys. Then
-  ``retarget.correction_passes`` closed-loop passes replay the action in RoboPianist's physics and,
-  where a goal onset was missed, press that finger deeper and earlier; where a key went down
-  that should not, lift the finger nearest to it. The best pass (note-onset F1) is kept.
+* ``action``: the corrected expert, the action actually applied in a closed-loop replay.
+  Playing fingertips go exactly onto their keys at ``retarget.press_depth_m`` below the key top,
+  one step early (keys go down about a step after the finger is commanded), the others
+  ``retarget.clearance_m`` above the keys; the feed-forward starts from RoboPianist's zero pose.
+  During the replay (:class:`_Expert`, RoboPianist ``replay``'s controller hook) each step adds an
+  integral term on the forearm slides (``retarget.forearm_ki``) and re-solves the IK of the step
+  when the physics showed a finger touching a key it must not play (lift it, or nudge a pressing
+  finger off its neighbour) or a key late going down (press deeper). Between the
+  ``retarget.correction_passes`` passes, missed onsets are pressed deeper and earlier and the
+  fingers that struck wrong keys (known from the contacts) are lifted there. The best pass by
+  note-onset F1 is kept; replaying its ``action`` open loop reproduces its key states.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
 _DEFAULT_CLEARANCE_M = 0.045  # hovering fingertips this far above the keys under them
-_DEFAULT_PASSES = 3
+_DEFAULT_PASSES = 2
 _DEFAULT_LEAD_STEPS = 1
 _DEFAULT_FOREARM_KI = 0.3  # per step, share of the forearm's tracking error added to its command
 _MAX_INTEGRAL_M = 0.03
@@ -45,8 +50,7 @@ _ONLINE_SHIFT_M = 0.003
 _ONLINE_DEEPER_M = 0.004  # within a pass: press deeper while the key is not yet down
 _RELEASE_M = 0.006  # above the key top between two strikes of the same key
 _ONSET_TOLERANCE_STEPS = 1
-_W_ONSET, _W_HELD, _W_HOVER = 4.0, 1.0, 0.1  # IK weights of fingertip targets
-_ONSET_WEIGHT_STEPS = 2
+_FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 _FOREARM_ACTIONS = np.array([20, 21, 42, 43])  # forearm_tx, forearm_ty of each hand
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
@@ -117,13 +121,13 @@ class _Retargeter:
         self.ik_iters = 0
         self.online_s = 0.0
 
-    def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str, weights=None):
+    def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str):
         from pandora_data.robot.action import lead_compensate, qpos_to_action
 
         n = len(targets)
         self.ctx.progress(desc, n, 0)
         t0 = time.perf_counter()
-        res = self.ik.solve_trajectory(targets, weights=weights)
+        res = self.ik.solve_trajectory(targets)
         self.ctx.progress(desc, n, n)
         self.ik_s += time.perf_counter() - t0
         self.ik_frames += n
@@ -198,17 +202,6 @@ def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
     return out
 
 
-def _finger_weights(led: np.ndarray) -> np.ndarray:
-    """(T, 10) IK weight per finger: a press about to start counts most, hovering least."""
-    w = np.where(led >= 0, _W_HELD, _W_HOVER)
-    prev = np.full_like(led, -1)
-    prev[1:] = led[:-1]
-    starting = (led >= 0) & (led != prev)
-    for d in range(_ONSET_WEIGHT_STEPS):
-        w[:len(w) - d][starting[d:]] = _W_ONSET  # the steps right up to and at the onset
-    return w
-
-
 class _ContactMap:
     """Which finger (0-9) and which key (0-87) each geom of the env belongs to (-1 if none)."""
 
@@ -256,10 +249,10 @@ class _Expert:
     those events so the next pass can act on them earlier.
     """
 
-    def __init__(self, ik, targets, weights, led, goal, q_plan, env, cmap, params):
+    def __init__(self, ik, targets, led, goal, q_plan, cmap, params):
         from pandora_data.robot.action import _action_map
 
-        self.ik, self.targets, self.weights, self.led = ik, targets, weights, led
+        self.ik, self.targets, self.led = ik, targets, led
         self.goal = goal[:, :schema.NUM_KEYS] > 0.5
         self.q_plan = q_plan
         self.mat, self.lo, self.hi = _action_map(ik.scene)
@@ -273,9 +266,9 @@ class _Expert:
         self.shift_next = np.zeros(schema.NUM_FINGERS)
         self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
         self.resolves = 0
-        self._arm_joint = None
 
     def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
+        del env  # everything needed was observed after the previous step
         a = np.array(a, dtype=np.float64)
         a[_FOREARM_ACTIONS] += self.integral
         if self.lift_next.any() or self.deep_next.any() or self.shift_next.any():
@@ -283,7 +276,7 @@ class _Expert:
             tg[:, 2] += self.lift_next - self.deep_next
             tg[:, 1] += self.shift_next
             self.ik.reset(self.q_plan[k])
-            q, _ = self.ik.solve(tg, weights=self.weights[k])
+            q, _ = self.ik.solve(tg)
             a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
             self.resolves += 1
         a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
@@ -406,9 +399,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     for p in range(params["correction_passes"] + 1):
         targets, led = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead, shift,
                                        params)
-        weights = _finger_weights(led)
-        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", weights)
-        expert = _Expert(rt.ik, targets, weights, led, goal, res.qpos, rt.env, cmap, params)
+        # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
+        # neglected fingers then hit neighbouring keys).
+        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}")
+        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0
@@ -449,6 +443,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     }, meta={"best_pass": best_pass})
 
     err = res.error[~np.isnan(res.error)] * 1e3
+    press_err = res.error[(kof >= 0) & ~np.isnan(res.error)] * 1e3
     frames = rt.ik_frames
     return {
         "frames": n,
@@ -456,6 +451,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "nominal_replay": _prf4(nominal_rep.metrics),
         "ik_error_mm": {"median": round(float(np.median(err)), 3) if err.size else None,
                         "p95": round(float(np.percentile(err, 95)), 3) if err.size else None},
+        "ik_error_press_mm": _stats(press_err),
+        "ik_press_over_5mm": round(float((press_err > _FAR_MM).mean()), 4) if press_err.size
+        else None,
+        "max_hand_span_m": _max_spans(kof),
         "ik_iterations_per_frame": round(rt.ik_iters / max(frames, 1), 3),
         "correction_passes": len(history) - 1,
         "best_pass": best_pass,
@@ -466,6 +465,28 @@ def run(ctx: StageContext) -> dict[str, Any]:
                     "ik_frames_per_s": round(frames / rt.ik_s, 1) if rt.ik_s else None,
                     "replay_steps_per_s": round(rep.steps_per_s, 1)},
     }
+
+
+def _stats(err_mm: np.ndarray) -> dict[str, float | None]:
+    if not err_mm.size:
+        return {"median": None, "p95": None}
+    return {"median": round(float(np.median(err_mm)), 3),
+            "p95": round(float(np.percentile(err_mm, 95)), 3)}
+
+
+def _max_spans(kof: np.ndarray) -> list[float]:
+    """Per hand, the widest y distance between keys its fingers hold at once (m)."""
+    from pandora_data.piano import geometry
+
+    y = geometry().center[:, 1]
+    out = []
+    for h in range(2):
+        keys = kof[:, 5 * h:5 * h + 5]
+        ys = np.where(keys >= 0, y[np.clip(keys, 0, None)], np.nan)
+        held = (keys >= 0).sum(axis=1) >= 2
+        span = np.nanmax(ys[held], axis=1) - np.nanmin(ys[held], axis=1) if held.any() else [0.0]
+        out.append(round(float(np.max(span)), 4))
+    return out
 
 
 STAGE = StageSpec(name="retarget", run=run, inputs=_inputs, outputs=_outputs, params=_params)

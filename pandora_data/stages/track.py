@@ -137,7 +137,7 @@ def detect_segment(video: Path | str, model: Path | str, start: int = 0, stop: i
     pending = 0
     lm = create_landmarker(Path(model), min_confidence)
     try:
-        for i, t, rgb in vframes.iter_frames(video, start=start, stop=stop):
+        for i, t, rgb in vframes.prefetch(vframes.iter_frames(video, start=start, stop=stop)):
             ms = max(int(round(t * _MS_PER_S)), last_ms + 1)  # MediaPipe needs strictly increasing
             last_ms = ms
             image = to_mp_image(rgb)

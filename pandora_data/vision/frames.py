@@ -8,6 +8,8 @@ fetched audio track (``audio.wav``) shares.
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from fractions import Fraction
@@ -19,6 +21,8 @@ import numpy as np
 from pandora_data.errors import StageError
 
 _FALLBACK_FPS = 30.0  # only when a stream declares no rate at all and no timestamps are usable
+DEFAULT_PREFETCH_FRAMES = 8  # decoded frames buffered ahead of the consumer (bounded memory)
+_PUT_POLL_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -158,6 +162,59 @@ def _frame_time(frame: av.VideoFrame, index: int, rate: float) -> float:
     if frame.pts is not None and frame.time_base is not None:
         return float(Fraction(frame.pts) * frame.time_base)
     return index / rate
+
+
+class _Failure:
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+
+_DONE = object()
+
+
+def prefetch(frames: Iterator[tuple[int, float, np.ndarray]],
+             depth: int = DEFAULT_PREFETCH_FRAMES) -> Iterator[tuple[int, float, np.ndarray]]:
+    """Decodes ahead in a background thread, at most ``depth`` frames, so that decoding overlaps
+    the consumer's work (FFmpeg and MediaPipe both release the GIL). Errors are re-raised here.
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=_PUT_POLL_S)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for item in frames:
+                if not put(item):
+                    return
+            put(_DONE)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer thread
+            put(_Failure(e))
+        finally:
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
+
+    th = threading.Thread(target=work, name="frame-prefetch", daemon=True)
+    th.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _DONE:
+                return
+            if isinstance(item, _Failure):
+                raise item.exc
+            yield item
+    finally:
+        stop.set()
+        th.join()
 
 
 def count_frames(path: Path | str) -> int:

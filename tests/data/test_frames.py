@@ -124,3 +124,16 @@ def test_real_clips_count_decoded_frames(name: str, n_frames: int, fps: int) -> 
     assert frames.count_frames(path) == n_frames  # WMV declares no frame count at all
     t = [t for _, t, _ in frames.iter_frames(path, stop=10)]
     np.testing.assert_allclose(np.diff(t), 1 / fps, atol=2e-3)
+
+
+def test_prefetch_same_frames_errors_and_early_stop(clip: Path, tmp_path: Path) -> None:
+    plain = [(i, t, rgb.sum()) for i, t, rgb in frames.iter_frames(clip)]
+    ahead = [(i, t, rgb.sum()) for i, t, rgb in frames.prefetch(frames.iter_frames(clip), 2)]
+    assert ahead == plain
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    with pytest.raises(StageError, match="empty"):
+        list(frames.prefetch(frames.iter_frames(empty)))
+    it = frames.prefetch(frames.iter_frames(clip), depth=1)
+    assert next(it)[0] == 0
+    it.close()  # stops and joins the decoding thread instead of hanging
