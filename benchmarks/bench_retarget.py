@@ -1,7 +1,7 @@
 """Retarget benchmark: IK frames/s per core, IK iterations per frame, replay steps/s vs bare env.
 
-Runs the retarget stage on robopianist's two bundled songs (synthetic MIDI-only demonstrations
-from tests/data/retarget_demo.py until the music planner lands) and prints, per song, the
+Runs fetch + align (the MIDI-only planner's demonstrations) and then the retarget stage on
+robopianist's two bundled songs and prints, per song, the
 corrected expert's and the nominal's replay metrics, the IK error, and the speeds, plus the bare
 RoboPianist env's steps/s on the same song (zero actions) as the ratio's reference.
 
@@ -25,10 +25,9 @@ import numpy as np  # noqa: E402
 
 from pandora_data.manifest import Song  # noqa: E402
 from pandora_data.robot.env import make_env  # noqa: E402
-from pandora_data.runner import StageContext  # noqa: E402
+from pandora_data.runner import StageContext, run_songs  # noqa: E402
 from pandora_data.stages import retarget  # noqa: E402
 from pandora_data.workdir import SongDir  # noqa: E402
-from tests.data.retarget_demo import write_demo_song  # noqa: E402
 
 _SONGS = ("twinkle-twinkle-trimmed", "nocturne-trimmed")
 
@@ -45,19 +44,18 @@ def _bare_env_rate(midi: Path) -> float:
 
 
 def main() -> None:
-    import robopianist
-
     ap = argparse.ArgumentParser()
-    ap.add_argument("--passes", type=int, default=3)
-    ap.add_argument("--clip", type=float, default=None, help="seconds of each song")
+    ap.add_argument("--passes", type=int, default=2)
     args = ap.parse_args()
-    data = Path(robopianist.__file__).parent / "music" / "data" / "rousseau"
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in _SONGS:
+        songs = [Song(id=name, midi=f"robopianist:rousseau/{name}.mid") for name in _SONGS]
+        run_songs(songs, tmp, ["fetch", "align"], show_progress=False)
+        for song in songs:
+            name = song.id
             wd = SongDir.of(tmp, name)
-            aligned = write_demo_song(wd.root, data / f"{name}.mid", args.clip)
-            ctx = StageContext(song=Song(id=name, midi=str(aligned)), wd=wd,
+            aligned = wd.aligned_midi
+            ctx = StageContext(song=song, wd=wd,
                                options={"retarget.correction_passes": args.passes},
                                log=lambda m: None)
             t0 = time.perf_counter()

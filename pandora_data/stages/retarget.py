@@ -34,7 +34,7 @@ from pandora_data.errors import StageError
 from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
-_DEFAULT_CLEARANCE_M = 0.045  # hovering fingertips this far above the keys under them
+_DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
 _DEFAULT_PASSES = 2
 _DEFAULT_LEAD_STEPS = 1
 _DEFAULT_FOREARM_KI = 0.3  # per step, share of the forearm's tracking error added to its command

@@ -57,6 +57,13 @@ def test_stage_writes_episode_and_report(song_dir):
     assert not np.array_equal(ep["action"], ep["action.nominal"])
     extra, _ = tables.read_table(song_dir.root / "retarget_extra.parquet")
     assert extra["targets"].shape == (n, 10, 3)
+    # The recorded action is the closed-loop expert's applied command: open loop it replays the
+    # same performance.
+    from pandora_data.robot.env import replay
+
+    again = replay(ep["action"], song_dir.aligned_midi)
+    assert np.array_equal(again.key_states, extra["key_states"])
+    assert again.metrics["onset_f1"] == pytest.approx(report["replay"]["onset_f1"], abs=1e-4)
     # A second run with the same inputs is skipped by hash.
     assert run_stage("retarget", ctx)["skipped"] is True
 

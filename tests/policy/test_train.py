@@ -73,11 +73,7 @@ def _fixed_loss(policy, ds: WindowDataset) -> float:
 
 @pytest.mark.slow
 def test_loss_falls_when_overfitting_a_tiny_dataset(tmp_path: Path) -> None:
-    """One 16-frame episode: the fixed-noise DDPM loss falls well below its initial value.
-
-    (Epsilon-prediction loss stays high at low-noise steps until x0 is memorised very precisely,
-    so within a CPU test budget the fall is ~2x, not the ~50x of a long run.)
-    """
+    """One 16-frame episode: the fixed-noise DDPM loss falls by a large factor (~5x in 400 steps)."""
     import copy
 
     from pandora_policy.data import fit_normalizer
@@ -94,7 +90,7 @@ def test_loss_falls_when_overfitting_a_tiny_dataset(tmp_path: Path) -> None:
     initial = _fixed_loss(DiffusionPolicy(copy.deepcopy(pcfg), norm), ds)
     out = train(cfg, copy.deepcopy(pcfg), progress=False)
     trained = _fixed_loss(out["policy"].eval(), ds)
-    assert trained < 0.7 * initial, (initial, trained)
+    assert trained < initial / 4, (initial, trained)
     log = json.loads((tmp_path / "run" / "log.json").read_text())
     assert log["steps"][-1]["loss"] < log["steps"][0]["loss"]
 
