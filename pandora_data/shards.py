@@ -398,7 +398,8 @@ def _write_into(root: Path, episodes: Iterable[tuple[dict[str, np.ndarray], Epis
         "total_tasks": len(tasks),
         "chunks_size": chunk_size,
         "data_files_size_in_mb": max_file_bytes / _BYTES_PER_MB,
-        "fps": fps,
+        # LeRobot readers expect an integer fps; keep a float only for a fractional rate.
+        "fps": int(fps) if float(fps).is_integer() else fps,
         "splits": {"train": f"0:{len(rows)}"},
         "data_path": DATA_PATH,
         "video_path": None,

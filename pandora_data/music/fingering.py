@@ -34,6 +34,9 @@ _INVALID_COST = 36.0  # an untracked finger costs like one 6 cm away
 _TOP_K = 3  # candidate fingers per note in a chord
 _MAX_STATES = 16  # candidate chord assignments kept per chord
 _W_HELD = 10.0  # finger already holding another key
+# Legato playing overlaps consecutive notes by tens of ms (and the MIDI-only planner lifts a finger a
+# control step early), so a finger only counts as holding a key when the overlap is longer.
+_LEGATO_OVERLAP_S = 0.1
 _W_ORDER = 2.0  # two fingers of one hand in the wrong order along the keyboard
 _SOFTMAX_T = 2.0  # temperature of the per-note confidence (cost units)
 _MAX_INTERP_GAP_S = 0.15  # fingertip samples further apart than this are not interpolated
@@ -190,7 +193,7 @@ def assign(song: MidiSong, tips: np.ndarray, valid: np.ndarray) -> Fingering:
     for ci in range(1, len(chords)):
         pc, c = chords[ci - 1], chords[ci]
         t_new = float(song.onset_s[c].min())
-        held = song.offset_s[pc] > t_new + CHORD_WINDOW_S
+        held = song.offset_s[pc] > t_new + _LEGATO_OVERLAP_S
         trans = np.zeros((len(cands[ci - 1]), len(cands[ci])))
         for a, (pf, _) in enumerate(cands[ci - 1]):
             held_f = {f: song.pitch[pn] for f, pn, h in zip(pf, pc, held, strict=True) if h}

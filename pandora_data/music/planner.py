@@ -1,24 +1,29 @@
-"""MIDI-only demonstrations: an ergonomic fingering planner and synthetic 3D fingertip trajectories.
+"""MIDI-only demonstrations: a fingering planner for RoboPianist's Shadow Hands and synthetic 3D
+fingertip trajectories.
 
 For a song with no video (or for the frames a video cannot explain) this plans, from the notes:
 
 1. which hand plays each note: a Viterbi pass over the chords (notes starting in the same control
    step), each state a split of the chord's pitch-sorted notes between the hands, costed by hand
-   capacity (5 fingers), hand span, hand travel, hands crossing and a weak register prior;
+   capacity (four comfortable fingers, the thumb as a fifth), the Shadow Hand's measured reach
+   (index->little ~9.4 cm), hand travel, the hands' minimum gap (12 cm) and a weak register prior;
 2. which finger: per hand a Viterbi pass whose states are order-preserving finger combinations for
-   the chord, costed by stretch between neighbouring fingers, thumb/little on black keys, hand
-   travel speed, reusing a finger that still holds a key, and crossing a held finger. This is a
-   dynamic-programming relative of RP1M's optimal-transport fingering (which matches fingers to
-   keys by travel distance), with hand-shape terms added so that the trajectories below stay
-   anatomically ordered;
+   the chord (a "hand position": the combination fixes where the index finger sits), costed by the
+   measured reach between each pair of fingers, cramping (fingers are ~18 mm wide), thumb use (the
+   robot thumb presses badly), hand-position shifts and their speed, and releasing a held key early
+   so that its finger or the hand can move on. A dynamic-programming relative of RP1M's
+   optimal-transport fingering, with the robot's hand shape as the constraint;
 3. fingertip positions in the piano frame (m), per control step: each hand follows a sequence of
-   hand shapes (pressed fingers on their keys, the others spread ~2.2 cm apart and ordered
-   thumb->little along +y for the right hand and -y for the left), moving with a minimum-jerk
-   profile between chords; a pressing finger sits on its key's press point at the key top for every
-   step the goal holds the key, and lifts to a hover height between notes, with cosine ramps.
+   hand positions (pressed fingers on their keys, the free ones at the Shadow Hand's natural
+   ~one-white-key spacing, at least 20 mm apart, ordered thumb->little along +y for the right hand
+   and -y for the left), moving with a minimum-jerk profile between chords; a pressing finger sits
+   on its key's press point at the key top while it holds the key, and lifts to a hover height 3 cm
+   above the black keys between notes, with cosine ramps (a re-struck key lifts within its
+   one-step release gap). Before a hand's first note it waits over its first keys.
 
 Everything is computed on the control-step grid of the goal roll (:mod:`pandora_data.music.goals`),
-so "pressing" means exactly "the goal holds this key at this step".
+so "pressing" means "the goal holds this key at this step"; a held key may be released early
+(never before its onset step) where the robot hand cannot hold it and play what follows.
 """
 
 from __future__ import annotations
@@ -35,40 +40,72 @@ from pandora_data.schema import CONTROL_TIMESTEP_S, NUM_FINGERS
 
 FINGERS_PER_HAND = 5
 RIGHT, LEFT = 0, 1
-FINGER_SPACING_M = 0.022  # natural lateral distance between neighbouring fingertips
-MIN_SPACING_M = 0.012  # fingertips closer than this would overlap
-HOVER_ABOVE_BLACK_M = 0.015  # fingers rest this far above the black-key tops
-_MAX_HAND_SPAN_M = 0.22  # thumb-to-little stretch of a large adult hand
-_MAX_PAIR_SPAN_M = 0.06  # per finger step between non-thumb fingers (a wide hand)
-_THUMB_EXTRA_SPAN_M = 0.04  # the thumb opens wider than the other fingers
+THUMB = 0
+# -- robot hand geometry (the planner plans for RoboPianist's Shadow Hands, not a human hand) -----
+WHITE_KEY_PITCH_M = 0.0235  # y distance between neighbouring white keys (robopianist piano MJCF)
+# Fingertip spacing of the Shadow Hand's index..little at the IK rest pose (robot/scene.py model,
+# robot/ik.py rest pose: tips at y 0.117, 0.139, 0.161, 0.183 m), i.e. ~one white key per finger.
+FINGER_SPACING_M = 0.022
+# Free (non-pressing) fingertips at least this far apart: Shadow fingers are ~18 mm wide, plus a
+# 2 mm margin so they do not touch each other or brush the neighbouring keys.
+MIN_SPACING_M = 0.020
+_PRESS_MIN_SPACING_M = 0.018  # pressing fingers closer than a finger width per finger step: cramp
+# Reach between two non-thumb fingers dj apart (measured with the mink IK of robot/ik.py, index on
+# C4's neighbour, the other finger on white keys further up): index->middle 2 white keys,
+# index->ring 3, index->little 4, middle->ring 2, middle->little 3, ring->little 2; one white key
+# more leaves 2-16 mm of IK error. So: (dj + 1) white keys.
+_REACH_EXTRA_KEYS = 1
+# The thumb tip sits 70 mm below the index tip (along the thumb->little direction) at the rest
+# pose (y 0.047 vs 0.117) and in front of the keys (x 0.055 m); it reaches index - 3 white keys
+# (4 give 12.5 mm of error), and never gets closer than ~5 mm to a white key's press point, so it
+# is used only when the other fingers cannot play a chord. (Pressing further back on the key, as
+# was suggested, measured worse: 6.3-8 mm error at -15/-30 mm.)
+THUMB_OFFSET_M = 0.070
+THUMB_REST_X_M = 0.055
+_THUMB_REACH_M = 3 * WHITE_KEY_PITCH_M
+HAND_REACH_M = 4 * WHITE_KEY_PITCH_M  # index->little (~9.4 cm)
+HAND_REACH_THUMB_M = HAND_REACH_M + _THUMB_REACH_M  # thumb->little at full stretch
+MIN_HAND_GAP_M = 0.12  # the retarget IK's default min forearm-to-forearm distance
+# Free fingers hover this far above the black-key tops (the Shadow Hand's middle phalanges hang
+# below the tips' line when curled: 3 cm keeps them off the keys).
+HOVER_ABOVE_BLACK_M = 0.03
+_THUMB_LIFT_M = 0.02  # a free thumb waits higher still (its rest pose is at z 0.111 m)
 _RAMP_STEPS = 2  # descent/lift ramps (control steps) when the notes leave room
 _MIDDLE_C_KEY = 39
 _RIGHT_HOME_KEY = 51  # C5: where an idle right hand waits
 _LEFT_HOME_KEY = 27  # C3
 _HELD_EPS_S = 1e-6
+_GAP_CM = 0.01  # cost unit of distances in centimetres
 
 # Hand assignment costs.
 _W_CAPACITY = 100.0  # per note above five in one hand
-_W_SPAN = 20.0  # per 2 cm above the maximum span
+_W_THUMB_NEEDED = 3.0  # per note above four in one hand (the thumb must play)
+_W_SPAN = 1.0  # per cm of a chord's span above HAND_REACH_M (thumb needed)
+_W_SPAN_HARD = 20.0  # per cm above HAND_REACH_THUMB_M (out of reach: flagged)
+_W_HELD_SPAN = 0.3  # per cm that held keys add beyond the reach (they are released early)
 _W_REGISTER = 0.3  # per 10 cm on the "wrong" side of middle C
 _W_HAND_MOVE = 1.0  # per 10 cm of hand-centre travel
-_W_HANDS_CROSS = 5.0  # left hand centre right of the right hand's
+_W_HANDS_GAP = 2.0  # per cm the two hands' centres come closer than MIN_HAND_GAP_M
+_W_HANDS_CROSS = 50.0  # left hand centre right of the right hand's
 _W_HELD_CROSS = 10.0  # a new note of one hand on the other side of a key the other hand holds
 
 # Finger assignment costs.
 _W_STRETCH = 0.5  # per (finger-spacing deviation / spacing)^2 between neighbouring fingers
-_W_CRAMP = 10.0  # neighbouring fingertips closer than MIN_SPACING_M
-_W_OVERSPAN = 50.0  # pair distance beyond what the hand can open
-_W_THUMB_BLACK = 1.0
+_W_CRAMP = 10.0  # neighbouring pressing fingertips closer than a finger width
+# One white key beyond the reach still leaves only 2-4 mm of IK error for every pair (measured as
+# above): a marginal stretch, cheaper than a thumb press; further is out of reach.
+_W_MARGINAL = 2.5  # per white key of stretch beyond the reach, up to one
+_W_OVERSPAN = 50.0  # pair distance beyond the reach plus one white key
+_W_THUMB = 4.0  # per thumb press (the robot thumb presses badly)
+_W_THUMB_BLACK = 2.0
 _W_LITTLE_BLACK = 0.5
 _FINGER_PRIOR = (0.0, 0.0, 0.0, 0.1, 0.3)  # ring and little fingers are weaker
 _W_FINGER_MOVE = 0.5  # per finger spacing of hand-origin travel
 _W_SPEED = 2.0  # per m/s of hand travel above _COMFORT_SPEED
 _COMFORT_SPEED_M_S = 1.0
-_W_HELD_REUSE = 1000.0  # the finger is still holding another key
+_W_RELEASE = 2.0  # a held key released early so that its finger / the hand can move on
 _W_QUICK_REUSE = 1.0  # the same finger on another key within _QUICK_S
 _QUICK_S = 0.3
-_W_HELD_ORDER = 20.0  # a new finger on the wrong side of a held finger
 
 
 @dataclass(frozen=True)
@@ -85,6 +122,10 @@ class Plan:
             if the note never shows in the goal).
         dt: control timestep (s).
         cost: total DP cost (lower is more comfortable).
+        press: (n, 2) int64 per note, the steps [start, end) its finger presses (end <= run's end:
+            a held key is let go early where the hand must move on).
+        out_of_reach: (n,) bool, the note's finger could not reach it from the hand position
+            that the rest of its chord (and held keys) needs: assigned anyway, flagged.
     """
 
     finger: np.ndarray
@@ -95,6 +136,8 @@ class Plan:
     run: np.ndarray
     dt: float
     cost: float
+    press: np.ndarray | None = None
+    out_of_reach: np.ndarray | None = None
 
 
 # -- goal runs ---------------------------------------------------------------------------------
@@ -136,6 +179,16 @@ def chords_of(steps: np.ndarray, order_key: np.ndarray) -> list[np.ndarray]:
 
 
 # -- hand assignment ---------------------------------------------------------------------------
+def _span_cost(ys: np.ndarray) -> float:
+    """Cost of one hand playing keys at ``ys`` (m) at once: free within the index->little reach,
+    a little beyond (the thumb must stretch), heavily beyond the thumb->little reach."""
+    if len(ys) < 2:
+        return 0.0
+    span = float(np.ptp(ys))
+    return (_W_SPAN * max(0.0, span - HAND_REACH_M) / _GAP_CM
+            + _W_SPAN_HARD * max(0.0, span - HAND_REACH_THUMB_M) / _GAP_CM)
+
+
 def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
                  ) -> tuple[np.ndarray, float]:
     """Hand per note (0 right, 1 left) by Viterbi over chord splits; returns (hand, cost).
@@ -166,23 +219,29 @@ def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
             best_mem = None
             for j, (pc, plc, prc, held, _) in enumerate(prev):
                 held_now = [h for h in held if h[0] > t0 + _HELD_EPS_S]
-                n_left = s + sum(1 for h in held_now if h[2] == LEFT)
-                n_right = (m - s) + sum(1 for h in held_now if h[2] == RIGHT)
                 cost = pc + base
                 for hh, hy in ((LEFT, left_y), (RIGHT, right_y)):
-                    # The hand must also still reach the keys it holds.
+                    cost += _span_cost(hy)
+                    # Keys the hand still holds widen its span; past the reach they are let go
+                    # early (a smaller loss than a missed onset).
                     ys_all = np.concatenate([hy, [h[1] for h in held_now if h[2] == hh]])
-                    if len(ys_all) > 1:
-                        cost += _W_SPAN * max(0.0, float(np.ptp(ys_all)) - _MAX_HAND_SPAN_M) / 0.02
-                cost += _W_CAPACITY * (max(0, n_left - 5) + max(0, n_right - 5))
+                    if len(hy) and len(ys_all) > len(hy):
+                        cost += _W_HELD_SPAN * max(0.0, float(np.ptp(ys_all)) - HAND_REACH_M
+                                                   ) / _GAP_CM
+                cost += _W_CAPACITY * (max(0, s - FINGERS_PER_HAND)
+                                       + max(0, m - s - FINGERS_PER_HAND))
+                cost += _W_THUMB_NEEDED * (max(0, s - FINGERS_PER_HAND + 1)
+                                           + max(0, m - s - FINGERS_PER_HAND + 1))
                 lc = float(left_y.mean()) if s else plc
                 rc = float(right_y.mean()) if m - s else prc
                 if s and plc is not None:
                     cost += _W_HAND_MOVE * abs(lc - plc) / 0.1
                 if m - s and prc is not None:
                     cost += _W_HAND_MOVE * abs(rc - prc) / 0.1
-                if lc is not None and rc is not None and lc > rc:
-                    cost += _W_HANDS_CROSS
+                if lc is not None and rc is not None:
+                    if lc > rc:
+                        cost += _W_HANDS_CROSS
+                    cost += _W_HANDS_GAP * max(0.0, MIN_HAND_GAP_M - (rc - lc)) / _GAP_CM
                 for _hoff, hy, hh in held_now:
                     if hh == LEFT and len(right_y) and right_y.min() < hy:
                         cost += _W_HELD_CROSS
@@ -210,22 +269,50 @@ def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
 
 
 # -- finger assignment -------------------------------------------------------------------------
-def _pair_span(j1: int, j2: int) -> float:
-    return _MAX_PAIR_SPAN_M * (j2 - j1) + (_THUMB_EXTRA_SPAN_M if j1 == 0 else 0.0)
+def natural_offset(j: int) -> float:
+    """Where finger j (0 thumb .. 4 little) sits relative to the index finger at rest, along the
+    hand's thumb->little direction (m)."""
+    return -THUMB_OFFSET_M if j == THUMB else (j - 1) * FINGER_SPACING_M
+
+
+def reach(j1: int, j2: int) -> float:
+    """Largest distance (m, along the keyboard) fingers j1 < j2 of one robot hand can press apart."""
+    if j1 == THUMB:
+        return _THUMB_REACH_M + (reach(1, j2) if j2 > 1 else 0.0)
+    return (j2 - j1 + _REACH_EXTRA_KEYS) * WHITE_KEY_PITCH_M
+
+
+def _overspan(combo: tuple[int, ...], u: np.ndarray, margin: float = WHITE_KEY_PITCH_M
+              ) -> list[tuple[int, int, float]]:
+    """(a, b, excess m) for index pairs (into combo) of fingers pressing farther apart than their
+    reach plus ``margin``."""
+    out = []
+    for a in range(len(combo)):
+        for b in range(a + 1, len(combo)):
+            j1, j2 = combo[a], combo[b]
+            if j1 != j2:
+                excess = abs(u[b] - u[a]) - reach(min(j1, j2), max(j1, j2))
+                if excess > margin:
+                    out.append((a, b, excess))
+    return out
 
 
 def _shape_cost(combo: tuple[int, ...], u: np.ndarray, black: np.ndarray) -> float:
     cost = sum(_FINGER_PRIOR[j] for j in combo)
     for (j1, u1), (j2, u2) in itertools.pairwise(zip(combo, u, strict=True)):
         dj, du = j2 - j1, u2 - u1
-        cost += _W_STRETCH * ((du - dj * FINGER_SPACING_M) / FINGER_SPACING_M) ** 2
-        if du < dj * MIN_SPACING_M:
-            cost += _W_CRAMP * (dj * MIN_SPACING_M - du) / MIN_SPACING_M + _W_CRAMP
-        if du > _pair_span(j1, j2):
-            cost += _W_OVERSPAN * (1.0 + (du - _pair_span(j1, j2)) / FINGER_SPACING_M)
+        nat = natural_offset(j2) - natural_offset(j1)
+        cost += _W_STRETCH * ((du - nat) / FINGER_SPACING_M) ** 2 if j1 != THUMB else 0.0
+        if dj > 0 and du < dj * _PRESS_MIN_SPACING_M:
+            cost += _W_CRAMP * (1.0 + (dj * _PRESS_MIN_SPACING_M - du) / _PRESS_MIN_SPACING_M)
+    for _, _, excess in _overspan(combo, u, margin=0.0):
+        stretch = excess / WHITE_KEY_PITCH_M
+        cost += _W_MARGINAL * min(stretch, 1.0)
+        if stretch > 1.0:
+            cost += _W_OVERSPAN * stretch
     for j, b in zip(combo, black, strict=True):
-        if b and j == 0:
-            cost += _W_THUMB_BLACK
+        if j == THUMB:
+            cost += _W_THUMB + (_W_THUMB_BLACK if b else 0.0)
         if b and j == FINGERS_PER_HAND - 1:
             cost += _W_LITTLE_BLACK
     return cost
@@ -236,6 +323,24 @@ def _combos(m: int) -> list[tuple[int, ...]]:
         return list(itertools.combinations(range(FINGERS_PER_HAND), m))
     # More notes than fingers: the extra notes share the little finger (reported as a cost).
     return [tuple(range(FINGERS_PER_HAND)) + (FINGERS_PER_HAND - 1,) * (m - FINGERS_PER_HAND)]
+
+
+def _conflicts(held: dict[int, tuple[float, float]], combo: tuple[int, ...], u: np.ndarray
+               ) -> list[int]:
+    """Held fingers that must let go for ``combo`` to press keys at ``u``: the same finger on
+    another key, a finger order the hand cannot make, or a pair beyond the reach."""
+    out = []
+    for hj, (_, hu) in held.items():
+        for cj, cu in zip(combo, u, strict=True):
+            if hj == cj:
+                bad = hu != cu
+            else:
+                bad = ((cj - hj) * (cu - hu) <= 0 or abs(cu - hu)
+                       > reach(min(cj, hj), max(cj, hj)) + WHITE_KEY_PITCH_M)
+            if bad:
+                out.append(hj)
+                break
+    return out
 
 
 def assign_fingers_hand(u: np.ndarray, black: np.ndarray, onset: np.ndarray, offset: np.ndarray,
@@ -256,10 +361,11 @@ def assign_fingers_hand(u: np.ndarray, black: np.ndarray, onset: np.ndarray, off
     states_per_chord = [_combos(len(c)) for c in chords]
     emis = [np.array([_shape_cost(cb, u[c], black[c]) for cb in cbs])
             for c, cbs in zip(chords, states_per_chord, strict=True)]
-    origin = [np.array([float(np.mean(u[c] - np.array(cb) * FINGER_SPACING_M)) for cb in cbs])
+    origin = [np.array([float(np.mean(u[c] - np.array([natural_offset(j) for j in cb])))
+                        for cb in cbs])
               for c, cbs in zip(chords, states_per_chord, strict=True)]
     acc = emis[0].copy()
-    # Per state, the keys its best path still holds: {finger: (offset_s, u)}.
+    # Per state, the keys its best path still holds: {finger: (offset step, u)}.
     mem = [{j: (float(offset[n]), float(u[n])) for j, n in zip(cb, chords[0], strict=True)}
            for cb in states_per_chord[0]]
     back: list[np.ndarray] = []
@@ -273,29 +379,28 @@ def assign_fingers_hand(u: np.ndarray, black: np.ndarray, onset: np.ndarray, off
         trans += _W_FINGER_MOVE * dor / FINGER_SPACING_M
         trans += _W_SPEED * np.clip(dor / gap - _COMFORT_SPEED_M_S, 0, None)
         quick = gap < _QUICK_S
+        helds = [{j: v for j, v in mem[a].items() if v[0] > t_new + _HELD_EPS_S}
+                 for a in range(n_prev)]
         for a, pcb in enumerate(states_per_chord[ci - 1]):
-            held = {j: v for j, v in mem[a].items() if v[0] > t_new + _HELD_EPS_S}
             for b, ccb in enumerate(states_per_chord[ci]):
-                extra = 0.0
-                for cj, cn in zip(ccb, c, strict=True):
-                    for hj, (_, hu) in held.items():
-                        if hj == cj and hu != u[cn]:
-                            extra += _W_HELD_REUSE
-                        elif hj != cj and (cj - hj) * (u[cn] - hu) <= 0:
-                            extra += _W_HELD_ORDER
-                    if quick and cj in pcb and cj not in held:
-                        pn = pc[pcb.index(cj)]
-                        if u[pn] != u[cn]:
-                            extra += _W_QUICK_REUSE * (1.0 - gap / _QUICK_S)
+                extra = _W_RELEASE * len(_conflicts(helds[a], ccb, u[c]))
+                if quick:
+                    for cj, cn in zip(ccb, c, strict=True):
+                        if cj in pcb and cj not in helds[a]:
+                            pn = pc[pcb.index(cj)]
+                            if u[pn] != u[cn]:
+                                extra += _W_QUICK_REUSE * (1.0 - gap / _QUICK_S)
                 trans[a, b] += extra
         tot = acc[:, None] + trans
         bp = np.argmin(tot, axis=0)
         acc = tot[bp, np.arange(n_cur)] + emis[ci]
         new_mem = []
         for b, ccb in enumerate(states_per_chord[ci]):
-            m = {j: v for j, v in mem[bp[b]].items() if v[0] > t_new + _HELD_EPS_S}
-            m.update({j: (float(offset[n]), float(u[n])) for j, n in zip(ccb, c, strict=True)})
-            new_mem.append(m)
+            held = dict(helds[bp[b]])
+            for j in _conflicts(held, ccb, u[c]):
+                del held[j]
+            held.update({j: (float(offset[n]), float(u[n])) for j, n in zip(ccb, c, strict=True)})
+            new_mem.append(held)
         mem = new_mem
         back.append(bp)
     s = int(np.argmin(acc))
@@ -306,6 +411,49 @@ def assign_fingers_hand(u: np.ndarray, black: np.ndarray, onset: np.ndarray, off
         if ci > 0:
             s = int(back[ci - 1][s])
     return out, total
+
+
+def release_early(finger: np.ndarray, run: np.ndarray, key_u: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """When each note's finger actually presses, and which notes are out of reach.
+
+    A held key is let go one step before a new press of its hand that it conflicts with (its
+    finger is needed elsewhere, or the hand must move beyond its reach), never before its own
+    onset step; a finger going straight from one key to another also lets go a step early so that
+    it can lift and travel.
+
+    Args:
+        finger: (n,) global finger per note.
+        run: (n, 2) steps [start, end) the goal holds each note's key.
+        key_u: (n, 2) per note, its key's position along each hand's thumb->little axis (m):
+            column h for hand h.
+
+    Returns:
+        (press (n, 2) steps [start, end), out_of_reach (n,) bool).
+    """
+    press = run.copy()
+    flagged = np.zeros(len(finger), dtype=bool)
+    shows = run[:, 1] > run[:, 0]
+    for hand in (RIGHT, LEFT):
+        base = hand * FINGERS_PER_HAND
+        sel = np.nonzero((finger // FINGERS_PER_HAND == hand) & shows)[0]
+        u = key_u[:, hand]
+        for s in np.unique(run[sel, 0]):
+            new = sel[run[sel, 0] == s]
+            combo = tuple(int(finger[n]) - base for n in new)
+            order = np.argsort(u[new], kind="stable")
+            for a, b, _ in _overspan(tuple(combo[i] for i in order), u[new][order]):
+                flagged[new[order[a]]] = flagged[new[order[b]]] = True
+            held = sel[(press[sel, 0] < s) & (press[sel, 1] >= s)]
+            for h in held:
+                hj = int(finger[h]) - base
+                if press[h, 1] == s:  # released at s: only a finger moving to a new key matters
+                    bad = any(hj == cj and u[h] != u[n] for cj, n in zip(combo, new, strict=True))
+                else:
+                    bad = bool(_conflicts({hj: (0.0, float(u[h]))}, combo, u[new]))
+                if bad:
+                    press[h, 1] = max(press[h, 0] + 1, s - 1)
+    return press, flagged
 
 
 # -- trajectories ------------------------------------------------------------------------------
@@ -319,27 +467,23 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
     return s ** 3 * (10 - 15 * s + 6 * s ** 2)
 
 
-def _shape(fixed: dict[int, float], rest_u: float) -> np.ndarray:
-    """(5,) fingertip u (thumb->little) with ``fixed`` fingers in place, the others interpolated
-    between them (or spread at the natural spacing beyond), then made strictly ordered."""
-    u = np.zeros(FINGERS_PER_HAND)
-    if not fixed:
-        return rest_u + np.arange(FINGERS_PER_HAND) * FINGER_SPACING_M
-    js = sorted(fixed)
-    for j in range(FINGERS_PER_HAND):
-        if j in fixed:
-            u[j] = fixed[j]
-        elif j < js[0]:
-            u[j] = fixed[js[0]] - (js[0] - j) * FINGER_SPACING_M
-        elif j > js[-1]:
-            u[j] = fixed[js[-1]] + (j - js[-1]) * FINGER_SPACING_M
-        else:
-            lo = max(k for k in js if k < j)
-            hi = min(k for k in js if k > j)
-            u[j] = fixed[lo] + (fixed[hi] - fixed[lo]) * (j - lo) / (hi - lo)
-    for j in range(1, FINGERS_PER_HAND):
-        u[j] = max(u[j], u[j - 1] + MIN_SPACING_M)
-    return u
+def _shape(fixed: dict[int, float], rest_origin: float) -> tuple[np.ndarray, float]:
+    """A hand position: (5,) fingertip u (thumb->little) and the index finger's u (m).
+
+    The ``fixed`` (pressing) fingers stay on their keys; the hand's origin (index-finger u) is
+    where those keys put it, and the free fingers take their natural place about it, pushed to
+    stay at least MIN_SPACING_M from their neighbours and in thumb->little order.
+    """
+    if fixed:
+        origin = float(np.mean([fixed[j] - natural_offset(j) for j in fixed]))
+    else:
+        origin = rest_origin
+    u = np.array([origin + natural_offset(j) for j in range(FINGERS_PER_HAND)])
+    pinned = np.zeros(FINGERS_PER_HAND, dtype=bool)
+    for j, v in fixed.items():
+        u[j] = v
+        pinned[j] = True
+    return _order(u[None], pinned[None])[0], origin
 
 
 def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int,
@@ -359,11 +503,11 @@ def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int
         sel = np.nonzero((finger >= base_f) & (finger < base_f + FINGERS_PER_HAND)
                          & (run[:, 1] > run[:, 0]))[0]
         home = _RIGHT_HOME_KEY if hand == RIGHT else _LEFT_HOME_KEY
-        rest_u = d * g.center[home, 1]
+        rest_origin = d * g.center[home, 1]
         # Keyframes: one per distinct run start of this hand.
         starts = np.unique(run[sel, 0]) if len(sel) else np.array([0])
         shapes_u, shapes_x, t_from, t_to = [], [], [], []
-        prev_u = None
+        prev_origin = rest_origin
         for ki, s in enumerate(starts):
             now = sel[(run[sel, 0] <= s) & (run[sel, 1] > s)]  # pressing at step s (incl. held)
             fixed_u: dict[int, float] = {}
@@ -371,14 +515,13 @@ def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int
             for n in now[np.argsort(run[now, 0])]:  # newest press wins a shared finger
                 fixed_u[int(finger[n]) - base_f] = d * press[keys[n], 1]
                 fixed_x.append(press[keys[n], 0])
-            rest = prev_u[0] if prev_u is not None else rest_u
-            u = _shape(fixed_u, rest)
+            u, prev_origin = _shape(fixed_u, prev_origin)
             x = np.full(FINGERS_PER_HAND, float(np.mean(fixed_x)) if fixed_x else press[home, 0])
+            x[THUMB] = THUMB_REST_X_M
             for n in now:
                 x[int(finger[n]) - base_f] = press[keys[n], 0]
             shapes_u.append(u)
             shapes_x.append(x)
-            prev_u = u
             if ki + 1 < len(starts):
                 nxt = starts[ki + 1]
                 # Move once the fingers that do not carry over have released (or mid-way).
@@ -403,7 +546,8 @@ def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int
             mine = sel[finger[sel] == f]
             mine = mine[np.argsort(run[mine, 0], kind="stable")]
             w = np.zeros(n_steps)
-            tx, ty, tz = hx[:, j].copy(), d * hu[:, j], np.full(n_steps, zh)
+            z_free = zh + (_THUMB_LIFT_M if j == THUMB else 0.0)
+            tx, ty, tz = hx[:, j].copy(), d * hu[:, j], np.full(n_steps, z_free)
             px, py, pz = tx.copy(), ty.copy(), tz.copy()
             for q, n in enumerate(mine):
                 a, b = int(run[n, 0]), int(run[n, 1])
@@ -435,6 +579,11 @@ def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int
     return tips.astype(np.float32), fingering, key_of
 
 
+def _fit(v: float, lo: float, hi: float) -> float:
+    """v clipped into [lo, hi], or the middle of the two where the room is empty (cramped)."""
+    return float(np.clip(v, lo, hi)) if lo <= hi else 0.5 * (lo + hi)
+
+
 def _order(u: np.ndarray, pinned: np.ndarray) -> np.ndarray:
     """Pushes unpinned fingertips (T, 5) so that u grows thumb -> little by >= MIN_SPACING_M.
 
@@ -455,18 +604,14 @@ def _order(u: np.ndarray, pinned: np.ndarray) -> np.ndarray:
                 elif j < p:
                     hi_b[j] = min(hi_b[j], row[p] - (p - j) * g)
         for j in range(FINGERS_PER_HAND):
-            if pin[j]:
-                continue
-            if lo_b[j] > hi_b[j]:
-                row[j] = 0.5 * (lo_b[j] + hi_b[j])
-            else:
-                row[j] = np.clip(row[j], lo_b[j], hi_b[j])
+            if not pin[j]:
+                row[j] = _fit(row[j], lo_b[j], hi_b[j])
         for j in range(1, FINGERS_PER_HAND):  # free neighbours among themselves
             if not pin[j] and row[j] < row[j - 1] + g:
-                row[j] = min(row[j - 1] + g, hi_b[j]) if np.isfinite(hi_b[j]) else row[j - 1] + g
+                row[j] = _fit(row[j - 1] + g, lo_b[j], hi_b[j])
         for j in range(FINGERS_PER_HAND - 2, -1, -1):
             if not pin[j] and row[j] > row[j + 1] - g:
-                row[j] = max(row[j + 1] - g, lo_b[j]) if np.isfinite(lo_b[j]) else row[j + 1] - g
+                row[j] = _fit(row[j + 1] - g, lo_b[j], hi_b[j])
     return out
 
 
@@ -513,6 +658,8 @@ def plan(song: MidiSong, dt: float = CONTROL_TIMESTEP_S, fingers: np.ndarray | N
                 if todo[n]:
                     finger[n] = h * FINGERS_PER_HAND + j
     hand = finger // FINGERS_PER_HAND
-    tips, fingering, key_of = synthesize(song, finger, run, n_steps, dt)
+    press, flagged = release_early(finger, run, np.stack([key_y, -key_y], axis=1))
+    tips, fingering, key_of = synthesize(song, finger, press, n_steps, dt)
     return Plan(finger=finger, hand=hand, fingertips=tips, fingering=fingering,
-                key_of_finger=key_of, run=run, dt=dt, cost=cost)
+                key_of_finger=key_of, run=run, dt=dt, cost=cost, press=press,
+                out_of_reach=flagged)

@@ -183,8 +183,8 @@ class IKResult:
     iterations: np.ndarray
 
 
-class HandsIK:
-    """Warm-started differential IK for both hands (one instance per worker; not thread-safe)."""
+class MinkHandsIK:
+    """Reference IK: one mink QP for both hands (slow; kept to check :class:`HandsIK` against)."""
 
     def __init__(self, options: IKOptions | None = None, scene: HandsScene | None = None):
         self.options = options or IKOptions()
@@ -335,3 +335,349 @@ class HandsIK:
             if progress is not None:
                 progress(k + 1)
         return out
+
+
+# Fast per-hand solver (HandsIK) ------------------------------------------------------------
+_SITE_POS_COST = 1.0
+_FAST_POSTURE_COST = 1e-3  # per rad: a 1 rad posture deviation weighs like 1 mm of tip error
+_FAST_FOREARM_COST = 0.05  # per m: a weak prior only (1 cm of forearm offset ~ 0.5 mm of tip)
+_MAX_HINGE_STEP = 0.35  # rad per Gauss-Newton iteration: keeps each step in the linear regime
+_MAX_SLIDE_STEP = 0.04  # m per iteration
+_STALL_REL = 0.02
+_TRUST_SHRINK = 0.25  # trust-region scale after a step that raised the cost
+_MIN_TRUST_SCALE = 0.01  # stop a hand once an iteration lowers its cost by less than 2 %
+_CLEAR_JOINT_M = 0.011  # phalanx capsule radius 9 mm + 2 mm: joints stay this far above the tops
+_CLEAR_TIP_M = 0.006  # fingertip site (on the pad surface) clearance above the tops
+_CLEAR_BODIES = ("middle", "distal")  # bodies whose origins (PIP, DIP joints) must stay clear
+_DIGITS = ("th", "ff", "mf", "rf", "lf")
+_INF = 1e30
+
+
+class _Gap:
+    """Forearm y separation of a qpos (what :class:`HandSeparationLimit` bounds, for both IKs)."""
+
+    def __init__(self, scene: HandsScene, min_gap_m: float):
+        self._scene = scene
+        self.min_gap = min_gap_m
+
+    def y(self, q: np.ndarray) -> np.ndarray:
+        s = self._scene
+        return s.root_y + s.tx_axis_y * q[s.tx_qpos]
+
+    def gap(self, q: np.ndarray) -> float:
+        y = self.y(q)
+        return float(y[0] - y[1])
+
+
+class HandsIK:
+    """Fast warm-started IK for both hands (one instance per worker; not thread-safe).
+
+    Each control step runs a few Gauss-Newton iterations. One forward-kinematics pass per
+    iteration serves both hands; each hand then solves its own 22-variable QP with daqp (the 26
+    joints with the four tendon-coupled J1/J2 pairs merged into one variable each, as the
+    tendon actuator drives them): minimise ``sum w_i^2 |J_i dz - e_i|^2`` over the hand's active
+    fingertips plus a weak posture prior, subject to box bounds that hold the joint limits, the
+    per-step velocity limits and a per-iteration trust region, and, for fingers marked ``clear``,
+    linearised constraints keeping their PIP and DIP joints and tip above the key tops (so a
+    hovering finger cannot strike a key with a phalanx). The hands are coupled only through the
+    minimum forearm gap, which becomes a bound on each forearm's slide around a split point.
+    A hand stops iterating once its fingertips are within ``tol_m`` or its cost stalls.
+    """
+
+    def __init__(self, options: IKOptions | None = None, scene: HandsScene | None = None):
+        import ctypes
+
+        self.options = options or IKOptions()
+        self.scene = scene or hands_scene()
+        m = self.scene.model
+        if m.nq != m.nv or not np.array_equal(m.jnt_qposadr, m.jnt_dofadr):
+            raise RuntimeError("hands model must have hinge/slide joints only (nq == nv)")
+        self.model = m
+        self.data = mujoco.MjData(m)
+        self.site_ids = np.array([self.scene.site_id(s) for s in self.scene.fingertip_sites])
+        self.rest_q = _rest_pose(m)
+        self.lo = np.empty(m.nq)
+        self.hi = np.empty(m.nq)
+        self.lo[m.jnt_qposadr], self.hi[m.jnt_qposadr] = m.jnt_range.T
+        slide = np.zeros(m.nq, dtype=bool)
+        slide[m.jnt_qposadr] = m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE
+        self.vstep = np.where(slide, _SLIDE_MAX_VEL, _HINGE_MAX_VEL) * _DT_S
+        self.trust = np.where(slide, _MAX_SLIDE_STEP, _MAX_HINGE_STEP)
+        self._ty_qpos = np.array([self.scene.joint_qpos(n[-1]) for n in self.scene.joint_names])
+        self.separation = _Gap(self.scene, self.options.min_hand_gap_m)
+        self._hands = [self._hand_layout(h) for h in range(2)]
+        self._jac = np.zeros((3, m.nv))
+        self._sense = {}
+        self._ctype = ctypes.c_int
+        self.q = self.rest_q.copy()
+        self._fk(self.q)
+        rest_tips = self.fingertips()
+        self._rest_tip_centre = np.stack([rest_tips[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
+                                          .mean(axis=0) for h in range(2)])
+        g = geometry()
+        self._white_top = float(g.top_z[~g.is_black].max())
+        self._black_top = float(g.top_z[g.is_black].max())
+
+    def _hand_layout(self, h: int) -> dict:
+        """qpos addresses of hand h, its reduced variables (z) and the map dq = S dz."""
+        m, s = self.model, self.scene
+        names = s.joint_names[h]
+        qadr = np.array([s.joint_qpos(n) for n in names])
+        prefix = HAND_PREFIXES[h]
+        merged = {f"{prefix}{j2}": f"{prefix}{j1}" for j1, j2 in COUPLED_JOINTS}
+        var_names = [n for n in names if not n.endswith(tuple(merged))]
+        col = {n: i for i, n in enumerate(var_names)}
+        sel = np.zeros((len(names), len(var_names)))
+        for r, n in enumerate(names):
+            leaf = n.rsplit("/", 1)[-1]
+            partner = next((v for v in var_names if v.endswith("/" + merged[leaf])), None) \
+                if leaf in merged else None
+            sel[r, col[partner if partner else n]] = 1.0
+        zq = qadr[[names.index(n) for n in var_names]]  # qpos address that carries each z
+        cost = np.full(len(var_names), _FAST_POSTURE_COST)
+        for i, n in enumerate(var_names):
+            if n.endswith((FOREARM_TX_SUFFIX, FOREARM_TY_SUFFIX)):
+                cost[i] = _FAST_FOREARM_COST
+        hand_model = "rh_shadow_hand/" if h == 0 else "lh_shadow_hand/"
+        clear_bodies = []
+        for d in _DIGITS:
+            ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{hand_model}{prefix}{d}{b}")
+                   for b in _CLEAR_BODIES]
+            if min(ids) < 0:
+                raise RuntimeError(f"hands model lacks the {d} phalanx bodies")
+            clear_bodies.append(ids)
+        return {"qadr": qadr, "sel": sel,
+                "zq": zq, "w2": cost ** 2, "nz": len(var_names), "clear_bodies": clear_bodies,
+                "fingers": np.arange(h * FINGERS_PER_HAND, (h + 1) * FINGERS_PER_HAND)}
+
+    def _fk(self, q: np.ndarray) -> None:
+        self.data.qpos[:] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Restarts the warm start from ``q`` (default: the rest pose)."""
+        self.q = (self.rest_q if q is None else np.asarray(q, dtype=np.float64)).copy()
+        self._fk(self.q)
+
+    def fingertips(self) -> np.ndarray:
+        """(10, 3) fingertip site positions of the current configuration (m)."""
+        return self.data.site_xpos[self.site_ids].copy()
+
+    def _posture_for(self, targets: np.ndarray) -> np.ndarray:
+        """Rest pose with each forearm placed under the centre of its hand's targets."""
+        q = self.rest_q.copy()
+        s = self.scene
+        for h in range(2):
+            tips = targets[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
+            tips = tips[~np.isnan(tips).any(axis=1)]
+            if not len(tips):
+                q[s.tx_qpos[h]] = self.q[s.tx_qpos[h]]
+                q[self._ty_qpos[h]] = self.q[self._ty_qpos[h]]
+                continue
+            centre = tips.mean(axis=0)
+            q[s.tx_qpos[h]] = (centre[1] - self._rest_tip_centre[h, 1]) * s.tx_axis_y[h]
+            q[self._ty_qpos[h]] = self._rest_tip_centre[h, 0] - centre[0]
+        return np.clip(q, self.lo, self.hi)
+
+    def _gap_bounds(self, q_post: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Bounds each forearm slide so that the forearms stay ``min_gap`` apart (in place)."""
+        s, gap = self.scene, self.options.min_hand_gap_m
+        y_cur = self.separation.y(self.q)
+        reach = self.vstep[s.tx_qpos]
+        split = float(np.mean(self.separation.y(q_post)))
+        low, high = y_cur[1] - reach[1] + gap / 2, y_cur[0] + reach[0] - gap / 2
+        split = float(np.clip(split, low, high)) if low <= high else float(np.mean(y_cur))
+        for h, bound_y in ((0, split + gap / 2), (1, split - gap / 2)):
+            a = s.tx_qpos[h]
+            q_bound = (bound_y - s.root_y[h]) / s.tx_axis_y[h]
+            # Right hand: y >= bound; left: y <= bound. The axis sign flips the q inequality.
+            if (h == 0) == (s.tx_axis_y[h] > 0):
+                lo[a] = max(lo[a], q_bound)
+            else:
+                hi[a] = min(hi[a], q_bound)
+
+    def _floor(self, x: float) -> float:
+        inside = _BLACK_KEY_X_BAND[0] <= x <= _BLACK_KEY_X_BAND[1]
+        return self._black_top if inside else self._white_top
+
+    def _hand_qp(self, hand: dict, err: np.ndarray, w: np.ndarray, active: np.ndarray,
+                 clear: np.ndarray | None, q_post: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray, scale: float = 1.0) -> np.ndarray | None:
+        """One Gauss-Newton step of one hand; returns dq for its qpos block, or None."""
+        import daqp
+
+        m, d = self.model, self.data
+        qadr, sel, zq = hand["qadr"], hand["sel"], hand["zq"]
+        nz = hand["nz"]
+        h_mat = np.diag(hand["w2"])
+        grad = hand["w2"] * (self.q[zq] - q_post[zq])
+        rows, rhs = [], []
+        for local, f in enumerate(hand["fingers"]):
+            if active[f]:
+                mujoco.mj_jacSite(m, d, self._jac, None, int(self.site_ids[f]))
+                jz = self._jac[:, qadr] @ sel
+                wf = w[f] * w[f]
+                h_mat += wf * (jz.T @ jz)
+                grad -= wf * (jz.T @ err[f])
+            if clear is not None and clear[f]:
+                # z(point) + Jz dz >= floor  <=>  -Jz dz <= z - floor
+                mujoco.mj_jacSite(m, d, self._jac, None, int(self.site_ids[f]))
+                tip = d.site_xpos[self.site_ids[f]]
+                rows.append(-(self._jac[2, qadr] @ sel))
+                rhs.append(tip[2] - self._floor(tip[0]) - _CLEAR_TIP_M)
+                for b in hand["clear_bodies"][local]:
+                    mujoco.mj_jacBody(m, d, self._jac, None, b)
+                    p = d.xpos[b]
+                    rows.append(-(self._jac[2, qadr] @ sel))
+                    rhs.append(p[2] - self._floor(p[0]) - _CLEAR_JOINT_M)
+        h_mat[np.diag_indices(nz)] += _QP_DAMPING
+        z = self.q[zq]
+        step = np.minimum(hi[zq] - z, scale * self.trust[zq])
+        back = np.maximum(lo[zq] - z, -scale * self.trust[zq])
+        back = np.minimum(back, step)
+        n_ineq = len(rows)
+        a_mat = np.array(rows) if n_ineq else np.zeros((0, nz))
+        upper = np.concatenate([step, np.asarray(rhs, dtype=np.float64)])
+        lower = np.concatenate([back, np.full(n_ineq, -_INF)])
+        sense = self._sense.get(nz + n_ineq)
+        if sense is None:
+            sense = self._sense[nz + n_ineq] = np.zeros(nz + n_ineq, dtype=self._ctype)
+        dz, _, flag, _ = daqp.solve(h_mat, grad, a_mat, upper, lower, sense)
+        if flag < 0 and n_ineq:  # clearance infeasible this step (e.g. start inside a key)
+            dz, _, flag, _ = daqp.solve(h_mat, grad, np.zeros((0, nz)), step, back,
+                                        self._sense.setdefault(nz, np.zeros(nz, self._ctype)))
+        if flag < 0:
+            return None
+        return sel @ dz
+
+    def solve(self, targets: np.ndarray, weights: np.ndarray | None = None,
+              clear: np.ndarray | None = None, fixed: np.ndarray | None = None
+              ) -> tuple[np.ndarray, int]:
+        """Moves the warm-started configuration toward one step's targets.
+
+        Args:
+            targets: (10, 3) fingertip targets (m); NaN rows are ignored (no target).
+            weights: optional (10,) relative weight of each fingertip target (default 1).
+            clear: optional (10,) bool: fingers whose PIP, DIP and tip must stay above the
+                key tops (non-playing fingers), as hard linearised constraints.
+            fixed: optional (nq,) joint positions to hold (NaN = free), e.g. a forearm path
+                planned elsewhere; clipped to what the step's velocity limits allow.
+
+        Returns:
+            (qpos copy, iterations used: the larger of the two hands').
+        """
+        opts = self.options
+        active = ~np.isnan(targets).any(axis=1)
+        w = np.where(active, _SITE_POS_COST if weights is None else np.asarray(weights), 0.0)
+        tg = np.where(active[:, None], targets, 0.0)
+        q_post = self._posture_for(targets)
+        lo = np.maximum(self.lo, self.q - self.vstep)
+        hi = np.minimum(self.hi, self.q + self.vstep)
+        self._gap_bounds(q_post, lo, hi)
+        lo = np.minimum(lo, hi)
+        if fixed is not None:
+            pin = ~np.isnan(fixed)
+            lo[pin] = hi[pin] = np.clip(fixed[pin], lo[pin], hi[pin])
+            q_post[pin] = lo[pin]
+        done = [False, False]
+        prev = [np.inf, np.inf]
+        scale = [1.0, 1.0]  # trust-region scale per hand, shrunk when a step made things worse
+        saved: list[np.ndarray | None] = [None, None]
+        retry = [False, False]
+        iters = 0
+        for it in range(opts.max_iters + 1):
+            err = tg - self.data.site_xpos[self.site_ids]
+            err[~active] = 0.0
+            dist = np.linalg.norm(err, axis=1)
+            moved = False
+            for h, hand in enumerate(self._hands):
+                if done[h]:
+                    continue
+                f, zq, qadr = hand["fingers"], hand["zq"], hand["qadr"]
+                cost = float(np.sum((w[f] * dist[f]) ** 2)
+                             + np.sum(hand["w2"] * (self.q[zq] - q_post[zq]) ** 2))
+                if retry[h]:
+                    retry[h] = False
+                elif cost > prev[h]:
+                    # The linearisation overshot: undo the step and retry with a smaller one.
+                    self.q[qadr] = saved[h]
+                    scale[h] *= _TRUST_SHRINK
+                    retry[h] = scale[h] >= _MIN_TRUST_SCALE and it < opts.max_iters
+                    done[h] = not retry[h]
+                    moved = True
+                    continue
+                elif (it == opts.max_iters or float(dist[f].max()) < opts.tol_m
+                      or prev[h] - cost < _STALL_REL * prev[h]):
+                    done[h] = True
+                    continue
+                if it == opts.max_iters:
+                    done[h] = True
+                    continue
+                prev[h] = cost
+                dq = self._hand_qp(hand, err, w, active, clear, q_post, lo, hi, scale[h])
+                if dq is None:
+                    done[h] = True
+                    continue
+                saved[h] = self.q[qadr].copy()
+                self.q[qadr] += dq
+                moved = True
+            if not moved:
+                break
+            iters = it + 1
+            self._fk(self.q)
+        return self.q.copy(), iters
+
+    def solve_trajectory(self, targets: np.ndarray, q0: np.ndarray | None = None,
+                         progress=None, weights: np.ndarray | None = None,
+                         clear: np.ndarray | None = None,
+                         fixed: np.ndarray | None = None) -> IKResult:
+        """Solves every step in order, each warm-started from the previous one.
+
+        Args:
+            targets: (T, 10, 3) fingertip targets (m); NaN rows ignored.
+            q0: initial configuration (default: rest pose, then the first step solved from it
+                with extra iterations so the episode does not start mid-motion).
+            progress: optional ``progress(n_done)`` callback.
+            weights: optional (T, 10) per-step fingertip weights (see :meth:`solve`).
+            clear: optional (T, 10) per-step clearance mask (see :meth:`solve`).
+            fixed: optional (T, nq) joint positions to hold per step, NaN = free.
+        """
+        t = len(targets)
+        nq = self.model.nq
+        out = IKResult(np.zeros((t, nq)), np.zeros((t, NUM_FINGERS, 3)),
+                       np.full((t, NUM_FINGERS), np.nan), np.zeros(t, dtype=np.int64))
+        self.reset(q0)
+
+        def at(a, k):
+            return None if a is None else a[k]
+
+        if t and q0 is None:
+            for _ in range(4):  # settle onto the first targets before timing matters
+                self.solve(targets[0], at(weights, 0), at(clear, 0), at(fixed, 0))
+        for k in range(t):
+            q, iters = self.solve(targets[k], at(weights, k), at(clear, k), at(fixed, k))
+            out.qpos[k] = q
+            out.iterations[k] = iters
+            out.achieved[k] = self.data.site_xpos[self.site_ids]
+            active = ~np.isnan(targets[k]).any(axis=1)
+            out.error[k, active] = np.linalg.norm(out.achieved[k, active] - targets[k, active],
+                                                  axis=1)
+            if progress is not None:
+                progress(k + 1)
+        return out
+
+
+FOREARM_TX_SUFFIX = "forearm_tx"
+FOREARM_TY_SUFFIX = "forearm_ty"
+
+
+def _rest_pose(model: mujoco.MjModel) -> np.ndarray:
+    """A relaxed playing posture: finger flexion joints part-way into their range."""
+    q = np.zeros(model.nq)
+    for j in range(model.njnt):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+        if name.endswith(_CURLED_JOINTS):
+            lo, hi = model.jnt_range[j]
+            q[model.jnt_qposadr[j]] = lo + _REST_CURL * (hi - lo)
+    return q

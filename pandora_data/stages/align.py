@@ -19,7 +19,9 @@ planned entirely.
 Options: ``align.dt`` (control step, s), ``align.audio_reference`` ("synth" | "notes"),
 ``align.drift`` (bool), ``align.max_offset_s`` (search radius around 0, s; default: any overlap),
 ``align.fix_octaves`` ("auto": fold up to 5 % stray notes into A0..C8 | true | false),
-``align.disagree_s`` (warning threshold, s), ``align.octave_search`` (bool, default true: with
+``align.disagree_s`` (warning threshold, s), ``align.lead_in_s`` (MIDI-only songs: the episode
+starts this long before the first onset, default 0.5 s, so the hands reach their first keys from
+RoboPianist's zero pose in time), ``align.octave_search`` (bool, default true: with
 fingertips and no manifest transpose/offset, try the MIDI an octave down/up and keep a shift that
 puts clearly more fingertips on sounding keys).
 """
@@ -49,6 +51,9 @@ _DRIFT_MIN_CONF = 0.2
 SOURCE_VIDEO, SOURCE_PLANNER = 0, 1
 _OCTAVE_SHIFTS = (0, -1, 1)
 _OCTAVE_GAIN = 1.5  # an octave shift must explain this many times more fingertip-on-key time
+# A MIDI-only episode starts this long before its first onset, so that the hands have time to
+# travel from RoboPianist's zero pose to their first keys (10 control steps at 20 Hz).
+_DEFAULT_LEAD_IN_S = 0.5
 
 
 def _flag(v: Any) -> bool:
@@ -77,7 +82,19 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "max_offset_s": ctx.opt("align.max_offset_s"),
         "fix_octaves": str(ctx.opt("align.fix_octaves", "auto")),
         "octave_search": _flag(ctx.opt("align.octave_search", True)),
+        "lead_in_s": _lead_in(ctx),
     }
+
+
+def _lead_in(ctx: StageContext) -> float:
+    """Silence before the first onset of a MIDI-only episode (s); 0 for a song with a video (its
+    episode window is the video's)."""
+    if not ctx.song.midi_only:
+        return 0.0
+    v = float(ctx.opt("align.lead_in_s", _DEFAULT_LEAD_IN_S))
+    if not np.isfinite(v) or v < 0:
+        raise PandoraError(f"option align.lead_in_s={v!r}: give a duration >= 0 (s)")
+    return v
 
 
 def _outputs(ctx: StageContext) -> list[Path]:
@@ -285,7 +302,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
         ctx.log(f"align: {song_rec.id}: {w}")
 
     # Episode window (MIDI time; warped MIDI time when a drift was fitted).
-    start, end = song.first_onset, song.duration
+    # MIDI-only: a lead-in before the first onset (the start may be negative MIDI time: the
+    # episode's MIDI then begins with silence).
+    start, end = song.first_onset - _lead_in(ctx), song.duration
     span = None if song_rec.midi_only else _video_span(ctx, tips, audio)
     if span is not None:
         start = max(start, span[0] - offset)
@@ -349,6 +368,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "notes_fingered_from_video": float((src_n == SOURCE_VIDEO).mean()) if ep.n_notes else 0.0,
         "mean_note_confidence": float(conf_n.mean()) if ep.n_notes else 0.0,
         "planner_cost": pl.cost, "warnings": warnings,
+        "lead_in_s": _lead_in(ctx),
+        "notes_out_of_reach": int(pl.out_of_reach.sum()) if pl.out_of_reach is not None else 0,
+        "thumb_notes": int(((fingers % FINGERS_PER_HAND) == 0).sum()),
     })
     return report
 

@@ -36,6 +36,13 @@ from pandora_data.runner import StageContext, StageSpec
 _DEFAULT_PRESS_DEPTH_M = 0.01
 _DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
 _DEFAULT_PASSES = 2
+_DEFAULT_HOVER_WEIGHT = 0.2
+_FOREARM_EFFORT = 1e-3  # weight of the servo lead in the forearm path plan (see plan_forearm)
+_HOLD_W = 0.3
+_TRANSPORT_SPEED = 1.0  # m/s of forearm travel the press schedule leaves time for
+_JUMP_M = 0.04  # a hand's onset this far (y) from the keys it holds counts as a leap
+_MIN_HOLD_STEPS = 2
+_FREE_W = 0.01  # IK weight of a hovering fingertip's target (pressing ones: 1)
 _DEFAULT_LEAD_STEPS = 1
 _DEFAULT_FOREARM_KI = 0.3  # per step, share of the forearm's tracking error added to its command
 _MAX_INTEGRAL_M = 0.03
@@ -73,6 +80,9 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "lead_steps": int(ctx.opt("retarget.lead_steps", _DEFAULT_LEAD_STEPS)),
         "forearm_ki": float(ctx.opt("retarget.forearm_ki", _DEFAULT_FOREARM_KI)),
         "min_hand_gap_m": float(ctx.opt("retarget.min_hand_gap_m", 0.12)),
+        "hover_weight": float(ctx.opt("retarget.hover_weight", _DEFAULT_HOVER_WEIGHT)),
+        "forearm_effort": float(ctx.opt("retarget.forearm_effort", _FOREARM_EFFORT)),
+        "transport_speed": float(ctx.opt("retarget.transport_speed", _TRANSPORT_SPEED)),
     }
 
 
@@ -115,19 +125,38 @@ class _Retargeter:
                                     hand_scale=params["hand_scale"],
                                     min_hand_gap_m=params["min_hand_gap_m"]))
         self.env = make_env(midi)
+        s = self.ik.scene
+        self._forearm_qpos = [np.array([s.tx_qpos[h], s.joint_qpos(s.joint_names[h][-1])])
+                              for h in range(2)]
         self.ik_s = 0.0
         self.replay_s = 0.0
         self.ik_frames = 0
         self.ik_iters = 0
         self.online_s = 0.0
 
-    def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str):
-        from pandora_data.robot.action import lead_compensate, qpos_to_action
+    def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str,
+                clear: np.ndarray | None = None, weights: np.ndarray | None = None,
+                plan_forearm_for: np.ndarray | None = None):
+        """IK of ``targets`` and its RoboPianist actions.
+
+        With ``plan_forearm_for`` (the led press schedule), the IK is solved twice: once free,
+        then with the forearms held on the path of :func:`plan_forearm` (their servos can follow
+        it), the fingers and wrist making up the difference.
+        """
+        from pandora_data.robot.action import actuator_lags, lead_compensate, qpos_to_action
 
         n = len(targets)
         self.ctx.progress(desc, n, 0)
         t0 = time.perf_counter()
-        res = self.ik.solve_trajectory(targets)
+        res = self.ik.solve_trajectory(targets, clear=clear, weights=weights)
+        if plan_forearm_for is not None and self.params["forearm_effort"] > 0:
+            self.ik_frames += n
+            self.ik_iters += int(res.iterations.sum())
+            tau1, tau2 = actuator_lags(self.ik.scene)
+            lags = (tau1[_FOREARM_ACTIONS].reshape(2, 2), tau2[_FOREARM_ACTIONS].reshape(2, 2))
+            fixed = plan_forearm(res.qpos, plan_forearm_for, self._forearm_qpos, lags,
+                                 schema.CONTROL_TIMESTEP_S, self.params["forearm_effort"])
+            res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
         self.ctx.progress(desc, n, n)
         self.ik_s += time.perf_counter() - t0
         self.ik_frames += n
@@ -172,6 +201,7 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
                 break
             led[s, f] = key
             depth[s, f] = depth[s + 1, f]
+    led = release_for_jumps(led, params["transport_speed"])
     targets = ik_mod.robot_targets(fingertips, led, press_depth_m=depth,
                                    clearance_m=params["clearance_m"],
                                    hand_scale=params["hand_scale"])
@@ -192,6 +222,114 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
         targets[t, f] = g.press_point(int(k))
         targets[t, f, 2] = g.top_z[k] + _RELEASE_M
     return targets, led
+
+
+def plan_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray],
+                 lags: tuple[np.ndarray, np.ndarray], dt: float,
+                 effort: float = _FOREARM_EFFORT) -> np.ndarray:
+    """Forearm paths the servos can follow, anticipating the hand's jumps.
+
+    The forearm slides' position servos lag by ~0.2 s (``actuator_lags``), so a forearm path
+    with a jump (a left hand leaping an octave between a bass note and a chord) is not followed
+    however the command leads it. Per forearm slide this solves the banded least squares
+
+        min sum_t w_t (x_t - x_ik_t)^2 + effort * sum_t (tau1 x'_t + tau2 x''_t)^2,
+
+    the second term being the feed-forward lead (command minus position) the path asks of the
+    servo. Weights: 1 in the steps around each press onset of the hand, ``_HOLD_W`` while it
+    holds keys, ``_FREE_W`` while it only hovers, so the hand moves during its free time and
+    arrives early.
+
+    Args:
+        q_ik: (T, nq) IK solution.
+        led: (T, 10) key each finger is commanded to press (-1 none).
+        tx_ty_qpos: per hand, the qpos addresses of forearm_tx and forearm_ty.
+        lags: (tau1, tau2) of those slides, same layout as ``tx_ty_qpos`` (s, s^2).
+        dt: control timestep (s).
+
+    Returns:
+        (T, nq) array, NaN except the planned forearm coordinates.
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    t = len(q_ik)
+    out = np.full(q_ik.shape, np.nan)
+    if t < 3:
+        return out
+    d1 = sparse.diags([-0.5, 0.5], [-1, 1], shape=(t, t)).tolil()
+    d1[0, :2] = [-1.0, 1.0]
+    d1[t - 1, t - 2:] = [-1.0, 1.0]
+    d2 = sparse.diags([1.0, -2.0, 1.0], [-1, 0, 1], shape=(t, t)).tolil()
+    d2[0, :3] = [0.0, 0.0, 0.0]
+    d2[t - 1, t - 3:] = [0.0, 0.0, 0.0]
+    d1, d2 = d1.tocsr() / dt, d2.tocsr() / dt ** 2
+    prev = np.full_like(led, -1)
+    prev[1:] = led[:-1]
+    onset = (led >= 0) & (led != prev)
+    for h, adr in enumerate(tx_ty_qpos):
+        fingers = slice(5 * h, 5 * h + 5)
+        w = np.where((led[:, fingers] >= 0).any(axis=1), _HOLD_W, _FREE_W)
+        on = onset[:, fingers].any(axis=1)
+        near = on.copy()
+        near[1:] |= on[:-1]
+        near[:-1] |= on[1:]
+        w[near] = 1.0
+        for j, a in enumerate(adr):
+            lead = lags[0][h][j] * d1 + lags[1][h][j] * d2
+            lhs = sparse.diags(w) + effort * (lead.T @ lead)
+            out[:, a] = spsolve(lhs.tocsc(), w * q_ik[:, a])
+    return out
+
+
+def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONTROL_TIMESTEP_S
+                      ) -> np.ndarray:
+    """Ends held keys early where the same hand must leap to its next onset.
+
+    A hand holding keys (a bass note) while its next onset lies far along the keyboard (the
+    chord an octave up) can only make the onset if it lets go first: its forearm servos need
+    about ``distance / speed_m_s`` to get there. Presses are cut at that time before the onset,
+    never shorter than ``_MIN_HOLD_STEPS`` (the onset itself is what is scored; a note that
+    cannot be held is better released than dragging the hand away from the next one).
+
+    Args:
+        led: (T, 10) key each finger presses per step (-1 none).
+        speed_m_s: forearm transport speed the schedule allows for (m/s); <= 0 disables.
+
+    Returns:
+        a new (T, 10) schedule.
+    """
+    from pandora_data.piano import geometry
+
+    out = led.copy()
+    if speed_m_s <= 0:
+        return out
+    y = geometry().center[:, 1]
+    prev = np.full_like(led, -1)
+    prev[1:] = led[:-1]
+    onset = (led >= 0) & (led != prev)
+    for h in range(2):
+        fingers = np.arange(5 * h, 5 * h + 5)
+        for t0 in np.nonzero(onset[1:, fingers].any(axis=1))[0] + 1:
+            new = [f for f in fingers if onset[t0, f]]
+            held = [f for f in fingers if out[t0 - 1, f] >= 0 and f not in new]
+            if not held:
+                continue
+            dist = abs(np.mean(y[led[t0, new]]) - np.mean(y[out[t0 - 1, held]]))
+            if dist < _JUMP_M:
+                continue
+            need = int(np.ceil(dist / speed_m_s / dt))
+            for f in held:
+                key = out[t0 - 1, f]
+                start = t0 - 1
+                while start > 0 and out[start - 1, f] == key:
+                    start -= 1
+                end = t0
+                while end < len(out) and out[end, f] == key:
+                    end += 1
+                cut = max(t0 - need, start + _MIN_HOLD_STEPS)
+                out[cut:end, f] = -1
+    return out
 
 
 def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
@@ -249,10 +387,10 @@ class _Expert:
     those events so the next pass can act on them earlier.
     """
 
-    def __init__(self, ik, targets, led, goal, q_plan, cmap, params):
+    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, clear=None):
         from pandora_data.robot.action import _action_map
 
-        self.ik, self.targets, self.led = ik, targets, led
+        self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
         self.goal = goal[:, :schema.NUM_KEYS] > 0.5
         self.q_plan = q_plan
         self.mat, self.lo, self.hi = _action_map(ik.scene)
@@ -276,7 +414,7 @@ class _Expert:
             tg[:, 2] += self.lift_next - self.deep_next
             tg[:, 1] += self.shift_next
             self.ik.reset(self.q_plan[k])
-            q, _ = self.ik.solve(tg)
+            q, _ = self.ik.solve(tg, clear=None if self.clear is None else self.clear[k])
             a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
             self.resolves += 1
         a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
@@ -401,8 +539,13 @@ def run(ctx: StageContext) -> dict[str, Any]:
                                        params)
         # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
         # neglected fingers then hit neighbouring keys).
-        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}")
-        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params)
+        clear = led < 0
+        # Presses first: hovering fingers only need to stay clear of the keys (a hard IK
+        # constraint), so their human positions are a weak preference.
+        weights = np.where(clear, params["hover_weight"], 1.0)
+        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
+                              weights=weights, plan_forearm_for=led)
+        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, clear)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0

@@ -19,11 +19,13 @@ with that many hands detected), ``fps`` (frames processed per second over the wh
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import queue as queue_mod
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,6 +94,26 @@ class RawDetections:
         return out
 
 
+@contextlib.contextmanager
+def quiet_native_stderr() -> Iterator[None]:
+    """Silences the C++ INFO lines LiteRT writes to fd 2 when a model loads or closes.
+
+    They bypass Python logging and every env switch (GLOG_minloglevel, TF_CPP_MIN_LOG_LEVEL), so
+    the file descriptor itself is pointed at /dev/null for the duration. Python exceptions still
+    carry MediaPipe's message.
+    """
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def create_landmarker(model: Path, min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> Any:
     """A MediaPipe HandLandmarker in VIDEO mode for two hands (caller closes it)."""
     from mediapipe.tasks.python import BaseOptions, vision
@@ -102,7 +124,8 @@ def create_landmarker(model: Path, min_confidence: float = DEFAULT_MIN_CONFIDENC
         min_hand_detection_confidence=min_confidence,
         min_hand_presence_confidence=min_confidence, min_tracking_confidence=min_confidence)
     try:
-        return vision.HandLandmarker.create_from_options(opts)
+        with quiet_native_stderr():
+            return vision.HandLandmarker.create_from_options(opts)
     except (RuntimeError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise PandoraError(f"{model}: MediaPipe cannot load this hand model ({msg}); "
@@ -159,7 +182,8 @@ def detect_segment(video: Path | str, model: Path | str, start: int = 0, stop: i
                 progress(pending)
                 pending = 0
     finally:
-        lm.close()
+        with quiet_native_stderr():
+            lm.close()
     if progress is not None and pending:
         progress(pending)
     m = len(px)

@@ -137,10 +137,13 @@ def test_stage_midi_only(tmp_path):
     assert rep["method"] == "none" and rep["offset_s"] == 0.0
     _check_outputs(wd, rep)
     src = load_midi(wd.midi)
-    assert rep["episode_start_midi_s"] == pytest.approx(src.first_onset)
-    assert load_midi(wd.aligned_midi).first_onset == pytest.approx(0.0, abs=1e-3)
+    # A 0.5 s lead-in: the hands get 10 steps to reach their first keys from the zero pose.
+    assert rep["lead_in_s"] == 0.5
+    assert rep["episode_start_midi_s"] == pytest.approx(src.first_onset - 0.5)
+    assert load_midi(wd.aligned_midi).first_onset == pytest.approx(0.5, abs=1e-3)
     cols, _ = read_table(wd.trajectory)
     assert (cols["source"] == 1).all()
+    assert not cols["goal"][:10, :88].any() and cols["goal"][10, :88].any()
     # skip-by-hash: a second run is a no-op
     assert run_stage("align", StageContext(song=Song(id="twinkle", midi="x"), wd=wd))["skipped"]
 

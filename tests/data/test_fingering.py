@@ -50,8 +50,15 @@ def _tracks(song, fingers, rng):
 def test_exact_on_synthetic_tracks(name):
     from pandora_data.music.planner import plan
 
+    dt = 0.05
     song = _song(name)
-    truth = plan(song, 0.05).finger  # a plausible fingering to recover
+    p = plan(song, dt)
+    truth = p.finger  # a plausible fingering to recover
+    # The planner lifts a held key early where its hand must move on; a performance consistent with
+    # that fingering releases those keys then too (else the same finger would hold two keys).
+    song = from_arrays(song.pitch, song.onset_s,
+                       np.minimum(song.offset_s, np.maximum(p.press[:, 1] * dt, song.onset_s + dt)),
+                       song.velocity)
     tips = _tracks(song, truth, np.random.default_rng(0))
     res = fingering.assign(song, tips, np.ones((song.n_notes, 10), dtype=bool))
     assert np.array_equal(res.finger, truth)
