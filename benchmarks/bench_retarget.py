@@ -43,6 +43,19 @@ def _bare_env_rate(midi: Path) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _ik_rates(targets: np.ndarray, clear: np.ndarray, frames: int = 200) -> tuple[float, float]:
+    """frames/s of HandsIK (with the stage's clearance mask) and of the mink reference."""
+    from pandora_data.robot.ik import HandsIK, MinkHandsIK
+
+    tg = targets[:frames].astype(np.float64)
+    rates = []
+    for ik, kw in ((HandsIK(), {"clear": clear[:frames]}), (MinkHandsIK(), {})):
+        t0 = time.perf_counter()
+        ik.solve_trajectory(tg, **kw)
+        rates.append(len(tg) / (time.perf_counter() - t0))
+    return rates[0], rates[1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--passes", type=int, default=2)
@@ -70,6 +83,14 @@ def main() -> None:
             print(f"  IK error mm {rep['ik_error_mm']}, iterations/frame "
                   f"{rep['ik_iterations_per_frame']}, passes {rep['correction_passes']} "
                   f"(best {rep['best_pass']})")
+            from pandora_data import tables
+
+            extra, _ = tables.read_table(retarget.extra_path(ctx))
+            traj, _ = tables.read_table(wd.trajectory)
+            clear = np.asarray(traj["key_of_finger"])[:len(extra["targets"])] < 0
+            fast, ref = _ik_rates(extra["targets"], clear)
+            print(f"  IK alone on 200 expert frames: HandsIK {fast:.0f} frames/s vs mink "
+                  f"reference {ref:.0f} (ratio {fast / ref:.1f})")
             print(f"  IK {tm['ik_frames_per_s']} frames/s/core (goal >= 1000); replay "
                   f"{tm['replay_steps_per_s']} steps/s vs bare env {bare:.0f} steps/s "
                   f"(ratio {tm['replay_steps_per_s'] / bare:.2f})")

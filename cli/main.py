@@ -81,6 +81,7 @@ def train(
     lr: float = typer.Option(1e-4, help="Peak learning rate."),
     val_fraction: float = typer.Option(0.1, help="Share of episodes held out for validation."),
     ddim_steps: int = typer.Option(10, help="Default DDIM steps stored in the checkpoint."),
+    prediction: str = typer.Option("epsilon", help="Model output: epsilon (noise) or sample (x0)."),
     threads: int | None = typer.Option(None, help="torch CPU threads."),
     progress: bool = typer.Option(True, help="Show the progress bar."),
 ) -> None:
@@ -92,13 +93,15 @@ def train(
     _check_dataset(dataset)
     if epochs < 1 or batch_size < 1:
         raise PandoraError("--epochs and --batch-size must be >= 1")
+    if prediction not in ("epsilon", "sample"):
+        raise PandoraError(f"--prediction {prediction}: use epsilon or sample")
     if out.exists() and (out / "train_state.pt").exists() and not resume:
         raise PandoraError(f"--out {out} already holds a run; pass --resume or pick a new --out")
     cfg = TrainConfig(dataset=str(dataset), out=str(out), epochs=epochs, batch_size=batch_size,
                       device=device, seed=seed, max_steps=max_steps, lr=lr,
                       val_fraction=val_fraction, threads=threads)
     pcfg = PolicyConfig(down_dims=_parse_dims(down_dims), residual=not no_residual,
-                        use_fingertips=fingertips, ddim_steps=ddim_steps)
+                        use_fingertips=fingertips, ddim_steps=ddim_steps, prediction=prediction)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)
     if summary["world_size"] > 1 and not _is_rank0():
         return

@@ -59,14 +59,25 @@ class NoiseSchedule:
         return ab.sqrt().view(shape) * x0 + (1 - ab).sqrt().view(shape) * noise
 
 
+PREDICTIONS = ("epsilon", "sample")
+
+
+def check_prediction(prediction: str) -> None:
+    if prediction not in PREDICTIONS:
+        raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
+
+
 def ddpm_loss(
     model: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     schedule: NoiseSchedule,
     x0: torch.Tensor,
     generator: torch.Generator | None = None,
     reduction: str = "mean",
+    prediction: str = "epsilon",
 ) -> torch.Tensor:
-    """Epsilon-prediction MSE: ``model(x_t, t)`` should recover the noise added to ``x0``.
+    """DDPM MSE: ``model(x_t, t)`` should recover the noise added to ``x0`` (epsilon prediction)
+    or ``x0`` itself (sample prediction, an ablation: it needs no identity path through the net
+    and so converges faster on short CPU schedules).
 
     Args:
         model: maps (noisy sample (B, ...), steps (B,)) to predicted noise of the same shape.
@@ -74,13 +85,16 @@ def ddpm_loss(
         x0: clean normalised targets (B, ...).
         generator: RNG for steps and noise (reproducible training and resume).
         reduction: "mean" (scalar) or "none" (per-sample (B,) losses, for weighted objectives).
+        prediction: "epsilon" or "sample".
     """
+    check_prediction(prediction)
     b = x0.shape[0]
     t = torch.randint(0, schedule.num_steps, (b,), generator=generator, device="cpu")
     noise = torch.randn(x0.shape, generator=generator, device="cpu", dtype=x0.dtype)
     t, noise = t.to(x0.device), noise.to(x0.device)
     pred = model(schedule.add_noise(x0, noise, t), t)
-    per = F.mse_loss(pred.float(), noise.float(), reduction="none").flatten(1).mean(1)
+    goal = noise if prediction == "epsilon" else x0
+    per = F.mse_loss(pred.float(), goal.float(), reduction="none").flatten(1).mean(1)
     return per.mean() if reduction == "mean" else per
 
 
@@ -94,9 +108,13 @@ class DDIMSampler:
         schedule: the training schedule.
         num_inference_steps: K, the number of denoising steps (must divide into T at least once).
         eta: 0 for deterministic DDIM, 1 for DDPM-like ancestral noise.
+        prediction: what the model outputs, "epsilon" (noise) or "sample" (x0).
     """
 
-    def __init__(self, schedule: NoiseSchedule, num_inference_steps: int = 10, eta: float = 0.0):
+    def __init__(self, schedule: NoiseSchedule, num_inference_steps: int = 10, eta: float = 0.0,
+                 prediction: str = "epsilon"):
+        check_prediction(prediction)
+        self.prediction = prediction
         k = int(num_inference_steps)
         if not 1 <= k <= schedule.num_steps:
             raise ValueError(f"DDIM steps must be in 1..{schedule.num_steps}, got {k}")
@@ -127,8 +145,13 @@ class DDIMSampler:
         eps: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """One DDIM update from step index ``i`` (0 = noisiest) given predicted noise ``eps``."""
-        x0 = ((x - self._sqrt_1m_ab[i] * eps) / self._sqrt_ab[i]).clamp(-_CLIP_SAMPLE, _CLIP_SAMPLE)
+        """One DDIM update from step index ``i`` (0 = noisiest) given the model output ``eps``
+        (predicted noise, or predicted x0 for sample prediction)."""
+        if self.prediction == "sample":
+            x0 = eps.clamp(-_CLIP_SAMPLE, _CLIP_SAMPLE)
+        else:
+            x0 = ((x - self._sqrt_1m_ab[i] * eps) / self._sqrt_ab[i]).clamp(-_CLIP_SAMPLE,
+                                                                             _CLIP_SAMPLE)
         # The noise direction re-derived from the clipped x0 (diffusers' use_clipped_model_output).
         eps = (x - self._sqrt_ab[i] * x0) / self._sqrt_1m_ab[i]
         out = self._sqrt_ab_prev[i] * x0 + self._dir[i] * eps

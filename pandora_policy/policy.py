@@ -48,6 +48,7 @@ class PolicyConfig:
     num_train_steps: int = 100
     ddim_steps: int = 10
     ddim_eta: float = 0.0
+    prediction: str = "epsilon"  # the default; "sample" (x0) is an ablation
     residual: bool = True
     use_fingertips: bool = False
     action_dim: int = ACTION_DIM
@@ -108,7 +109,8 @@ class DiffusionPolicy(nn.Module):
         def model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             return self.unet.denoise(x, self.unet.film_params(t, cond_enc))
 
-        return ddpm_loss(model, self.schedule, target, generator, reduction)
+        return ddpm_loss(model, self.schedule, target, generator, reduction,
+                         self.config.prediction)
 
     def forward(
         self, cond: torch.Tensor, target: torch.Tensor, generator: torch.Generator | None = None
@@ -122,7 +124,7 @@ class DiffusionPolicy(nn.Module):
             float(eta if eta is not None else self.config.ddim_eta),
         )
         if key not in self._samplers:
-            self._samplers[key] = DDIMSampler(self.schedule, *key)
+            self._samplers[key] = DDIMSampler(self.schedule, *key, self.config.prediction)
         return self._samplers[key]
 
     @torch.inference_mode()

@@ -6,12 +6,18 @@ Two parts:
   each hand is scaled about its wrist proxy, fingers that play a key are put exactly on that key's
   press point at ``press_depth_m`` below its top, and the other fingers are kept ``clearance_m``
   above the keys.
-* :class:`HandsIK` solves differential IK per control step with mink: a position-only
-  :class:`mink.FrameTask` per fingertip site (10), a posture task, a task tying each tendon-coupled
-  J1 to its J2 (the physics drives J1 + J2 with one tendon, so the IK keeps them equal), joint
-  (configuration) and velocity limits, and a hand-separation limit that keeps the right forearm at
-  least ``min_hand_gap_m`` to the right of the left one so the hands do not collide. Each step
-  warm-starts from the previous step's solution.
+* :class:`HandsIK` (the one to use) solves each control step with a few Gauss-Newton
+  iterations, one small box-bounded daqp QP per hand (see its docstring): joint, velocity and
+  trust-region bounds as boxes, hovering fingers' phalanges kept above the key tops, the hands
+  kept on their own side of a split plane and their forearms ``min_hand_gap_m`` apart. About
+  5x the speed of the mink version and more accurate (it rejects steps that raise the cost,
+  where mink's fixed-step iteration stalled: that, not the thumb's kinematics, was why the
+  thumb stopped ~6-8 mm short of white keys; black-key press points are ~4-7 mm out of the
+  thumb's reach because forearm_ty cannot move the hand further from the player than 6 cm).
+* :class:`MinkHandsIK` is the earlier mink formulation, kept as the reference the tests check
+  the fast solver against: a position-only :class:`mink.FrameTask` per fingertip site (10), a
+  posture task, a task tying each tendon-coupled J1 to its J2, joint and velocity limits, and a
+  hand-separation limit. Each step warm-starts from the previous step's solution.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ _SOLVER = "daqp"
 _DT_S = 0.05  # one control step (schema.CONTROL_TIMESTEP_S); velocity limits act per step
 _DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
 _DEFAULT_CLEARANCE_M = 0.015
-_DEFAULT_MIN_HAND_GAP_M = 0.12  # forearm-to-forearm y distance; the palms are ~9 cm wide
+_DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm-to-forearm y distance; the forearms are 15 cm wide
 _DEFAULT_MAX_ITERS = 12
 _DEFAULT_TOL_M = 5e-4  # stop iterating once every active fingertip is within 0.5 mm
 _STALL_M = 5e-5  # stop iterating when the worst error improves less than this per iteration
@@ -350,6 +356,10 @@ _CLEAR_JOINT_M = 0.011  # phalanx capsule radius 9 mm + 2 mm: joints stay this f
 _CLEAR_TIP_M = 0.006  # fingertip site (on the pad surface) clearance above the tops
 _CLEAR_BODIES = ("middle", "distal")  # bodies whose origins (PIP, DIP joints) must stay clear
 _DIGITS = ("th", "ff", "mf", "rf", "lf")
+# Inner side of each hand (the thumb and index point toward the other hand): these points stay
+# on their hand's side of a split plane y = c, so the hands cannot collide.
+_SIDE_BODIES = ("thmiddle", "thdistal", "ffmiddle", "ffdistal")
+_SIDE_MARGIN_M = 0.012  # capsule radius 9-10 mm + 2 mm, each side of the split plane
 _INF = 1e30
 
 
@@ -379,8 +389,11 @@ class HandsIK:
     fingertips plus a weak posture prior, subject to box bounds that hold the joint limits, the
     per-step velocity limits and a per-iteration trust region, and, for fingers marked ``clear``,
     linearised constraints keeping their PIP and DIP joints and tip above the key tops (so a
-    hovering finger cannot strike a key with a phalanx). The hands are coupled only through the
-    minimum forearm gap, which becomes a bound on each forearm's slide around a split point.
+    hovering finger cannot strike a key with a phalanx). The hands are coupled only through two
+    split points fixed before the step: the minimum forearm gap becomes a bound on each
+    forearm's slide, and each hand's thumb and index (middle and distal phalanges, thumb tip)
+    stay ``_SIDE_MARGIN_M`` on their side of a plane midway between the hands' innermost targets
+    (in RoboPianist the thumbs collide long before the forearms do).
     A hand stops iterating once its fingertips are within ``tol_m`` or its cost stalls.
     """
 
@@ -407,6 +420,7 @@ class HandsIK:
         self.separation = _Gap(self.scene, self.options.min_hand_gap_m)
         self._hands = [self._hand_layout(h) for h in range(2)]
         self._jac = np.zeros((3, m.nv))
+        self._split: float | None = None
         self._sense = {}
         self._ctype = ctypes.c_int
         self.q = self.rest_q.copy()
@@ -446,7 +460,10 @@ class HandsIK:
             if min(ids) < 0:
                 raise RuntimeError(f"hands model lacks the {d} phalanx bodies")
             clear_bodies.append(ids)
-        return {"qadr": qadr, "sel": sel,
+        side_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{hand_model}{prefix}{b}")
+                       for b in _SIDE_BODIES]
+        return {"qadr": qadr, "sel": sel, "side_bodies": side_bodies,
+                "side_sign": 1.0 if h == 0 else -1.0,
                 "zq": zq, "w2": cost ** 2, "nz": len(var_names), "clear_bodies": clear_bodies,
                 "fingers": np.arange(h * FINGERS_PER_HAND, (h + 1) * FINGERS_PER_HAND)}
 
@@ -497,6 +514,25 @@ class HandsIK:
             else:
                 hi[a] = min(hi[a], q_bound)
 
+    def _split_plane(self, targets: np.ndarray, active: np.ndarray) -> float | None:
+        """y of the plane between the hands: midway between their innermost targets.
+
+        A hand without targets yields: the plane sits just past the other hand's innermost
+        target, so only the idle hand is pushed out of the way. None without any target.
+        """
+        inner = []
+        for h, hand in enumerate(self._hands):
+            f = hand["fingers"]
+            ys = targets[f[active[f]], 1]
+            inner.append(None if not len(ys) else (ys.min() if h == 0 else ys.max()))
+        if inner[0] is None and inner[1] is None:
+            return None
+        if inner[1] is None:
+            return float(inner[0] - 2 * _SIDE_MARGIN_M)
+        if inner[0] is None:
+            return float(inner[1] + 2 * _SIDE_MARGIN_M)
+        return float(np.mean(inner))
+
     def _floor(self, x: float) -> float:
         inside = _BLACK_KEY_X_BAND[0] <= x <= _BLACK_KEY_X_BAND[1]
         return self._black_top if inside else self._white_top
@@ -531,6 +567,17 @@ class HandsIK:
                     p = d.xpos[b]
                     rows.append(-(self._jac[2, qadr] @ sel))
                     rhs.append(p[2] - self._floor(p[0]) - _CLEAR_JOINT_M)
+        if self._split is not None:
+            # sign * (y + Jy dz - c) >= margin  <=>  -sign Jy dz <= sign (y - c) - margin
+            sign = hand["side_sign"]
+            tip = int(self.site_ids[hand["fingers"][0]])
+            mujoco.mj_jacSite(m, d, self._jac, None, tip)
+            rows.append(-sign * (self._jac[1, qadr] @ sel))
+            rhs.append(sign * (d.site_xpos[tip][1] - self._split) - _SIDE_MARGIN_M)
+            for b in hand["side_bodies"]:
+                mujoco.mj_jacBody(m, d, self._jac, None, b)
+                rows.append(-sign * (self._jac[1, qadr] @ sel))
+                rhs.append(sign * (d.xpos[b][1] - self._split) - _SIDE_MARGIN_M)
         h_mat[np.diag_indices(nz)] += _QP_DAMPING
         z = self.q[zq]
         step = np.minimum(hi[zq] - z, scale * self.trust[zq])
@@ -544,7 +591,12 @@ class HandsIK:
         if sense is None:
             sense = self._sense[nz + n_ineq] = np.zeros(nz + n_ineq, dtype=self._ctype)
         dz, _, flag, _ = daqp.solve(h_mat, grad, a_mat, upper, lower, sense)
-        if flag < 0 and n_ineq:  # clearance infeasible this step (e.g. start inside a key)
+        if flag < 0 and n_ineq:
+            # Infeasible within this step's box (a point already below its floor by more than
+            # the step can fix): ask only that no violated point gets worse.
+            upper[nz:] = np.maximum(upper[nz:], 0.0)
+            dz, _, flag, _ = daqp.solve(h_mat, grad, a_mat, upper, lower, sense)
+        if flag < 0 and n_ineq:
             dz, _, flag, _ = daqp.solve(h_mat, grad, np.zeros((0, nz)), step, back,
                                         self._sense.setdefault(nz, np.zeros(nz, self._ctype)))
         if flag < 0:
@@ -576,6 +628,7 @@ class HandsIK:
         hi = np.minimum(self.hi, self.q + self.vstep)
         self._gap_bounds(q_post, lo, hi)
         lo = np.minimum(lo, hi)
+        self._split = self._split_plane(targets, active)
         if fixed is not None:
             pin = ~np.isnan(fixed)
             lo[pin] = hi[pin] = np.clip(fixed[pin], lo[pin], hi[pin])

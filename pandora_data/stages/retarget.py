@@ -11,7 +11,13 @@ Two actions per step:
 * ``action``: the corrected expert, the action actually applied in a closed-loop replay.
   Playing fingertips go exactly onto their keys at ``retarget.press_depth_m`` below the key top,
   one step early (keys go down about a step after the finger is commanded), the others
-  ``retarget.clearance_m`` above the keys; the feed-forward starts from RoboPianist's zero pose.
+  ``retarget.clearance_m`` above the keys, with the IK holding their PIP/DIP joints and tips
+  above the key tops as hard constraints and weighting their targets by
+  ``retarget.hover_weight``. A finger waits above its key for a few steps before pressing it
+  and lifts straight off after. Holds that would keep a hand from leaping to its next onset
+  are released early (:func:`release_for_jumps`), and presses the IK cannot reach
+  (``retarget.drop_mm``) are dropped instead of spreading their error over the hand. The
+  feed-forward starts from RoboPianist's zero pose.
   During the replay (:class:`_Expert`, RoboPianist ``replay``'s controller hook) each step adds an
   integral term on the forearm slides (``retarget.forearm_ki``) and re-solves the IK of the step
   when the physics showed a finger touching a key it must not play (lift it, or nudge a pressing
@@ -36,12 +42,20 @@ from pandora_data.runner import StageContext, StageSpec
 _DEFAULT_PRESS_DEPTH_M = 0.01
 _DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
 _DEFAULT_PASSES = 2
+_DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm meshes are ~15 cm wide: closer, they collide
 _DEFAULT_HOVER_WEIGHT = 0.2
-_FOREARM_EFFORT = 1e-3  # weight of the servo lead in the forearm path plan (see plan_forearm)
+# Weight of the servo lead in the forearm path plan (see plan_forearm). Off by default: on
+# nocturne its effect (+-0.05 onset F1) was within the run-to-run spread of small changes.
+_FOREARM_EFFORT = 0.0
 _HOLD_W = 0.3
-_TRANSPORT_SPEED = 1.0  # m/s of forearm travel the press schedule leaves time for
-_JUMP_M = 0.04  # a hand's onset this far (y) from the keys it holds counts as a leap
+_TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for
+_JUMP_M = 0.06  # a hand's onset this far (y, centroids) from the keys it holds is a leap
 _MIN_HOLD_STEPS = 2
+_APPROACH_STEPS = 3  # a finger hovers over its key this many steps before pressing it
+_APPROACH_M = 0.02  # ... this far above the key top
+_LIFT_STEPS = 1
+_DROP_MM = 8.0  # a press whose IK error stays above this is dropped (see _drop_unreachable)
+_DROP_CHECK_STEPS = 2
 _FREE_W = 0.01  # IK weight of a hovering fingertip's target (pressing ones: 1)
 _DEFAULT_LEAD_STEPS = 1
 _DEFAULT_FOREARM_KI = 0.3  # per step, share of the forearm's tracking error added to its command
@@ -79,10 +93,11 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "hand_scale": float(ctx.opt("retarget.hand_scale", 1.0)),
         "lead_steps": int(ctx.opt("retarget.lead_steps", _DEFAULT_LEAD_STEPS)),
         "forearm_ki": float(ctx.opt("retarget.forearm_ki", _DEFAULT_FOREARM_KI)),
-        "min_hand_gap_m": float(ctx.opt("retarget.min_hand_gap_m", 0.12)),
+        "min_hand_gap_m": float(ctx.opt("retarget.min_hand_gap_m", _DEFAULT_MIN_HAND_GAP_M)),
         "hover_weight": float(ctx.opt("retarget.hover_weight", _DEFAULT_HOVER_WEIGHT)),
         "forearm_effort": float(ctx.opt("retarget.forearm_effort", _FOREARM_EFFORT)),
         "transport_speed": float(ctx.opt("retarget.transport_speed", _TRANSPORT_SPEED)),
+        "drop_mm": float(ctx.opt("retarget.drop_mm", _DROP_MM)),
     }
 
 
@@ -221,7 +236,47 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
         k = prev[t, f]
         targets[t, f] = g.press_point(int(k))
         targets[t, f, 2] = g.top_z[k] + _RELEASE_M
-    return targets, led
+    guided = _approach_and_lift(targets, led, g)
+    return targets, led, guided
+
+
+def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
+    """Hovering fingers wait above the key they press next, and leave a key straight upward.
+
+    A hovering finger's own target (the human's, or the planner's) may lie anywhere; a finger
+    that reaches its key sideways in the last step arrives late or strikes a neighbour. For
+    ``_APPROACH_STEPS`` steps before each press the finger's target is its key's press point
+    at ``_APPROACH_M`` above the key top, and for ``_LIFT_STEPS`` after a release it lifts above
+    the key it left. Edits ``targets`` in place.
+
+    Returns:
+        (T, 10) bool, the steps and fingers whose target was set here.
+    """
+    n = len(led)
+    guided = np.zeros(led.shape, dtype=bool)
+    press = np.stack([g.press_point(int(i)) for i in range(len(g.top_z))])
+    prev = np.full_like(led, -1)
+    prev[1:] = led[:-1]
+    for t, f in np.argwhere((led >= 0) & (led != prev)):
+        k = led[t, f]
+        for s in range(t - 1, max(t - 1 - _APPROACH_STEPS, -1), -1):
+            if led[s, f] >= 0 or guided[s, f]:
+                break
+            targets[s, f, :2] = press[k, :2]
+            targets[s, f, 2] = max(targets[s, f, 2], g.top_z[k] + _APPROACH_M) \
+                if not np.isnan(targets[s, f, 2]) else g.top_z[k] + _APPROACH_M
+            guided[s, f] = True
+    nxt = np.full_like(led, -1)
+    nxt[:-1] = led[1:]
+    for t, f in np.argwhere((led >= 0) & (nxt < 0)):
+        k = led[t, f]
+        for s in range(t + 1, min(t + 1 + _LIFT_STEPS, n)):
+            if led[s, f] >= 0 or guided[s, f]:
+                break
+            targets[s, f, :2] = press[k, :2]
+            targets[s, f, 2] = g.top_z[k] + _APPROACH_M
+            guided[s, f] = True
+    return guided
 
 
 def plan_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray],
@@ -236,9 +291,11 @@ def plan_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray]
         min sum_t w_t (x_t - x_ik_t)^2 + effort * sum_t (tau1 x'_t + tau2 x''_t)^2,
 
     the second term being the feed-forward lead (command minus position) the path asks of the
-    servo. Weights: 1 in the steps around each press onset of the hand, ``_HOLD_W`` while it
-    holds keys, ``_FREE_W`` while it only hovers, so the hand moves during its free time and
-    arrives early.
+    servo. (Penalising velocity and acceleration separately, i.e. plain smoothing, measured
+    worse on nocturne: it rounds off the arrival at the onset.) Weights: 1 in the steps around
+    each press onset of the hand, ``_HOLD_W`` while it holds keys, ``_FREE_W`` while it only
+    hovers, so the hand moves during its free time and arrives early. Optional (see
+    ``retarget.forearm_effort``).
 
     Args:
         q_ik: (T, nq) IK solution.
@@ -286,8 +343,8 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
                       ) -> np.ndarray:
     """Ends held keys early where the same hand must leap to its next onset.
 
-    A hand holding keys (a bass note) while its next onset lies far along the keyboard (the
-    chord an octave up) can only make the onset if it lets go first: its forearm servos need
+    A hand holding keys (a bass note) while its next onset lies far from them (centroids ``_JUMP_M``
+    apart, e.g. the chord an octave up) can only make the onset if it lets go first: its forearm servos need
     about ``distance / speed_m_s`` to get there. Presses are cut at that time before the onset,
     never shorter than ``_MIN_HOLD_STEPS`` (the onset itself is what is scored; a note that
     cannot be held is better released than dragging the hand away from the next one).
@@ -316,7 +373,7 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
             if not held:
                 continue
             dist = abs(np.mean(y[led[t0, new]]) - np.mean(y[out[t0 - 1, held]]))
-            if dist < _JUMP_M:
+            if dist < _JUMP_M:  # the hand plays both from about one position: keep holding
                 continue
             need = int(np.ceil(dist / speed_m_s / dt))
             for f in held:
@@ -330,6 +387,49 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
                 cut = max(t0 - need, start + _MIN_HOLD_STEPS)
                 out[cut:end, f] = -1
     return out
+
+
+def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params) -> tuple[np.ndarray, int]:
+    """Removes presses the IK cannot reach (beyond the hand's span, across the other hand).
+
+    An unreachable press target is not merely missed: the IK spreads its error over the hand,
+    so its finger and neighbours land between keys and strike wrong ones. One IK pass over the
+    expert targets finds presses whose finger stays more than ``retarget.drop_mm`` from its key
+    over the press's first steps; those presses become hovering (the other fingers are then
+    met exactly). (Also cutting holds whose error grows later measured worse on nocturne.)
+
+    Returns:
+        (key_of_finger without those presses, number of presses dropped).
+    """
+    limit = params["drop_mm"] * 1e-3
+    if limit <= 0:
+        return kof, 0
+    targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth.copy(),
+                                           np.zeros(kof.shape), np.zeros(kof.shape, np.int64),
+                                           np.zeros(kof.shape), params)
+    clear = led < 0
+    t0 = time.perf_counter()
+    res = rt.ik.solve_trajectory(targets, clear=clear,
+                                 weights=np.where(clear & ~guided, params["hover_weight"], 1.0))
+    rt.ik_s += time.perf_counter() - t0
+    rt.ik_frames += len(targets)
+    rt.ik_iters += int(res.iterations.sum())
+    base = params["lead_steps"]
+    out = kof.copy()
+    dropped = 0
+    prev = np.full_like(kof, -1)
+    prev[1:] = kof[:-1]
+    for t, f in np.argwhere((kof >= 0) & (kof != prev)):
+        k = kof[t, f]
+        end = t
+        while end < len(kof) and kof[end, f] == k:
+            end += 1
+        s0 = max(t - base, 0)  # the led press starts ``base`` steps before the onset
+        err = res.error[s0:min(s0 + _DROP_CHECK_STEPS, len(kof)), f]
+        if np.nanmin(err) > limit:
+            out[t:end, f] = -1
+            dropped += 1
+    return out, dropped
 
 
 def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
@@ -528,6 +628,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     nominal_rep = rt.replay(nominal)
 
     depth = np.full(kof.shape, params["press_depth_m"])
+    kof, dropped = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
     lift = np.zeros(kof.shape)
     shift = np.zeros(kof.shape)
     lead = np.zeros(kof.shape, dtype=np.int64)
@@ -535,14 +636,15 @@ def run(ctx: StageContext) -> dict[str, Any]:
     best = None
     history = []
     for p in range(params["correction_passes"] + 1):
-        targets, led = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead, shift,
+        targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead,
+                                               shift,
                                        params)
         # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
         # neglected fingers then hit neighbouring keys).
         clear = led < 0
         # Presses first: hovering fingers only need to stay clear of the keys (a hard IK
         # constraint), so their human positions are a weak preference.
-        weights = np.where(clear, params["hover_weight"], 1.0)
+        weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
         act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
                               weights=weights, plan_forearm_for=led)
         expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, clear)
@@ -599,6 +701,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         else None,
         "max_hand_span_m": _max_spans(kof),
         "ik_iterations_per_frame": round(rt.ik_iters / max(frames, 1), 3),
+        "presses_dropped": dropped,
         "correction_passes": len(history) - 1,
         "best_pass": best_pass,
         "passes": history,

@@ -82,11 +82,109 @@ def test_ik_reaches_forward_kinematics_targets():
 
 
 def test_ik_keeps_hands_apart():
-    ik = HandsIK(IKOptions(min_hand_gap_m=0.15))
+    ik = HandsIK(IKOptions(min_hand_gap_m=0.16))
     g = geometry()
     k = pitch_to_key(60)
     tips = np.tile(g.press_point(k), (3, 10, 1))  # both hands asked onto the same key
     tips[..., 2] += 0.02
     res = ik.solve_trajectory(tips)
     for q in res.qpos:
-        assert ik.separation.gap(q) >= 0.15 - 1e-6
+        assert ik.separation.gap(q) >= 0.16 - 1e-6
+
+
+def _single_thumb_errors(ik, pitches):
+    g = geometry()
+    out = []
+    for p in pitches:
+        k = pitch_to_key(p)
+        tips = np.full((6, 10, 3), np.nan)
+        tips[:, 0] = g.press_point(k)
+        tips[:, 0, 2] = g.top_z[k] - 0.01
+        out.append(ik.solve_trajectory(tips).error[-1, 0])
+    return np.array(out)
+
+
+def test_thumb_reaches_white_key_press_points():
+    """The right thumb alone reaches a white key's press point 1 cm deep (it is reachable)."""
+    err = _single_thumb_errors(HandsIK(), (60, 64, 67, 72))
+    assert err.max() < 1e-3, err
+
+
+def test_fast_ik_agrees_with_mink_reference():
+    """The per-hand daqp IK meets reachable targets at least as well as the mink QP."""
+    from pandora_data.robot.ik import MinkHandsIK
+
+    scene = hands_scene()
+    model = scene.model
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(7)
+    sites = [scene.site_id(s) for s in scene.fingertip_sites]
+    lo, hi = model.jnt_range[np.argsort(model.jnt_qposadr)].T
+    q = HandsIK().rest_q.copy()
+    targets = []
+    for _ in range(12):
+        q = np.clip(q + rng.normal(0, 0.03, model.nq), lo, hi)
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        targets.append(data.site_xpos[sites].copy())
+    fast = HandsIK().solve_trajectory(np.array(targets))
+    ref = MinkHandsIK().solve_trajectory(np.array(targets))
+    assert np.nanmedian(fast.error) < 1e-3
+    assert np.nanmedian(fast.error) <= np.nanmedian(ref.error) + 2e-4
+
+
+def test_clear_fingers_keep_phalanges_above_the_keys():
+    """Non-playing fingers asked below the key tops stay above them only when marked clear."""
+    g = geometry()
+    k = pitch_to_key(64)
+    tips = np.full((8, 10, 3), np.nan)
+    tips[:, 0:5] = g.press_point(k)
+    tips[:, 0:5, 1] += np.linspace(-0.04, 0.05, 5)
+    tips[:, 0:5, 2] = g.top_z[k] - 0.015  # everything below the key tops
+    tips[:, 2, 2] = g.top_z[k] - 0.01  # the middle finger presses
+    clear = np.zeros((8, 10), dtype=bool)
+    clear[:, [0, 1, 3, 4]] = True
+    white_top = g.top_z[~g.is_black].max()
+
+    def lowest(res, ik):
+        data = mujoco.MjData(ik.model)
+        data.qpos[:] = res.qpos[-1]
+        mujoco.mj_kinematics(ik.model, data)
+        zs = [data.site_xpos[ik.site_ids[f]][2] for f in (0, 1, 3, 4)]
+        for f in (0, 1, 3, 4):
+            zs += [data.xpos[b][2] for b in ik._hands[0]["clear_bodies"][f]]
+        return min(zs)
+
+    ik = HandsIK()
+    free = ik.solve_trajectory(tips)
+    assert lowest(free, ik) < white_top  # without the constraint they dip into the keys
+    res = ik.solve_trajectory(tips, clear=clear)
+    assert lowest(res, ik) >= white_top + 0.005
+    assert res.error[-1, 2] < 3e-3  # and the pressing finger still gets to its key
+
+
+def test_fixed_joints_are_held():
+    ik = HandsIK()
+    g = geometry()
+    tips = np.tile(g.press_point(pitch_to_key(72)), (4, 10, 1))
+    tips[..., 2] += 0.03
+    tips[:, 5:] = np.nan
+    fixed = np.full((4, ik.model.nq), np.nan)
+    fixed[:, ik.scene.tx_qpos[0]] = 0.05
+    res = ik.solve_trajectory(tips, fixed=fixed)
+    np.testing.assert_allclose(res.qpos[:, ik.scene.tx_qpos[0]], 0.05)
+
+
+def test_thumbs_stay_on_their_side():
+    """Both hands asked onto one key: the inner points stay apart by the side margins."""
+    ik = HandsIK()
+    g = geometry()
+    tips = np.tile(g.press_point(pitch_to_key(60)), (4, 10, 1))
+    tips[..., 2] += 0.02
+    res = ik.solve_trajectory(tips)
+    data = mujoco.MjData(ik.model)
+    data.qpos[:] = res.qpos[-1]
+    mujoco.mj_kinematics(ik.model, data)
+    right = min(data.xpos[b][1] for b in ik._hands[0]["side_bodies"])
+    left = max(data.xpos[b][1] for b in ik._hands[1]["side_bodies"])
+    assert right - left >= 2 * 0.012 - 2e-3

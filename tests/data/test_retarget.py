@@ -51,6 +51,7 @@ def test_stage_writes_episode_and_report(song_dir):
     assert set(report["ik_error_mm"]) == {"median", "p95"}
     assert report["ik_error_mm"]["median"] < 2.0
     assert report["correction_passes"] <= 1
+    assert report["presses_dropped"] >= 0
     # Pressing at depth on the key beats the raw surface-touching nominal, and plays the scale.
     assert report["replay"]["onset_f1"] >= 0.8
     assert report["replay"]["onset_f1"] >= report["nominal_replay"]["onset_f1"]
@@ -75,3 +76,49 @@ def test_bad_trajectory_is_one_clear_error(song_dir):
     ctx = StageContext(song=Song(id="scale", midi="x"), wd=song_dir)
     with pytest.raises(PandoraError, match="key_of_finger"):
         run_stage("retarget", ctx)
+
+
+def test_release_for_jumps_frees_the_hand_before_a_leap():
+    from pandora_data.piano import pitch_to_key
+    from pandora_data.stages.retarget import release_for_jumps
+
+    led = np.full((30, 10), -1)
+    bass, chord, near = pitch_to_key(36), pitch_to_key(55), pitch_to_key(38)
+    led[0:20, 9] = bass  # left little finger holds a bass note ...
+    led[12:20, 5] = chord  # ... while the left thumb must strike 2 octaves up at step 12
+    led[0:20, 4] = pitch_to_key(72)  # right hand unaffected
+    out = release_for_jumps(led, speed_m_s=0.6)
+    assert (out[:, 5] == led[:, 5]).all() and (out[:, 4] == led[:, 4]).all()
+    assert (out[:2, 9] == bass).all()  # the bass onset is still played
+    assert (out[12:, 9] == -1).all()  # and let go before the leap
+    released = int(np.argmax(out[:, 9] < 0))
+    assert released <= 12 - 1
+    near_led = led.copy()
+    near_led[12:20, 5] = near  # a neighbouring key: no leap, the hold stays
+    assert (release_for_jumps(near_led, 0.6) == near_led).all()
+
+
+def test_plan_forearm_asks_less_of_the_servo_and_arrives():
+    """A step in the IK forearm path becomes one the servo can follow with a smaller lead."""
+    from pandora_data.robot.action import actuator_lags
+    from pandora_data.stages.retarget import _FOREARM_ACTIONS, plan_forearm
+
+    t, nq = 40, 52
+    q = np.zeros((t, nq))
+    q[20:, 26] = 0.15  # left forearm_tx jumps 15 cm at step 20, where a press starts
+    led = np.full((t, 10), -1)
+    led[20:26, 6] = 30
+    tau1, tau2 = actuator_lags()
+    lags = (tau1[_FOREARM_ACTIONS].reshape(2, 2), tau2[_FOREARM_ACTIONS].reshape(2, 2))
+    plan = plan_forearm(q, led, [np.array([0, 1]), np.array([26, 27])], lags, 0.05,
+                        effort=1e-2)
+    x = plan[:, 26]
+    assert np.isnan(plan[:, 2]).all()  # only forearm coordinates are planned
+    assert abs(x[21] - 0.15) < 0.01  # there a step after the onset
+
+    def lead(path):
+        v = np.gradient(path, 0.05)
+        return np.abs(lags[0][1, 0] * v + lags[1][1, 0] * np.gradient(v, 0.05)).max()
+
+    assert lead(x) < 0.75 * lead(q[:, 26])
+    assert x[18] > 0.005  # it starts moving before the onset
