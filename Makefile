@@ -7,7 +7,11 @@ export PYTHONWARNINGS := ignore
 DEMO_WORK := work/demo
 DEMO_SHARDS := shards/demo
 DEMO_RUN := runs/demo
-DEMO_EPOCHS ?= 30
+# A CPU-sized schedule (~2200 optimiser steps, a few minutes on 2 cores). On such short schedules the
+# x0 ("sample") parameterisation learns the residual far faster than epsilon prediction (the default of
+# `pandora train`, meant for long GPU runs); see the closing notes for the measurements.
+DEMO_TRAIN := --epochs 100 --batch-size 32 --down-dims 64,128,256 --lr 1e-3 --prediction sample
+FINETUNE := --iterations 2 --rollouts-per-iter 2
 
 .PHONY: setup setup-test demo test lint bench clean
 
@@ -21,8 +25,13 @@ demo: setup
 	$(VENV)/pandora-data build manifests/demo.toml --workdir $(DEMO_WORK) --out $(DEMO_SHARDS)
 	$(VENV)/pandora-data validate $(DEMO_SHARDS)
 	$(VENV)/pandora-data info $(DEMO_SHARDS)
-	$(VENV)/pandora train --dataset $(DEMO_SHARDS) --out $(DEMO_RUN) --epochs $(DEMO_EPOCHS)
+	@if [ -f $(DEMO_RUN)/train_state.pt ]; then echo "demo: $(DEMO_RUN) already trained (make clean to retrain)"; \
+	else $(VENV)/pandora train --dataset $(DEMO_SHARDS) --out $(DEMO_RUN) $(DEMO_TRAIN); fi
 	$(VENV)/pandora eval --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS)
+	$(VENV)/pandora finetune --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS) --out $(DEMO_RUN)-ft-none --oracle none $(FINETUNE)
+	$(VENV)/pandora finetune --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS) --out $(DEMO_RUN)-ft-local --oracle local $(FINETUNE)
+	@if [ -n "$$PANDORA_LLM_BASE_URL" ]; then $(VENV)/pandora finetune --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS) --out $(DEMO_RUN)-ft-http --oracle http $(FINETUNE); \
+	else echo "demo: set PANDORA_LLM_BASE_URL (+ PANDORA_LLM_MODEL, PANDORA_LLM_API_KEY) to fine-tune with the HTTP LLM oracle too"; fi
 
 test: setup-test
 	$(VENV)/python -m pytest -q -p no:cacheprovider tests

@@ -41,7 +41,7 @@ from pandora_data import schema
 from pandora_data.errors import PandoraError
 from pandora_data.manifest import Song
 from pandora_data.schema import EpisodeMeta
-from pandora_data.workdir import SongDir
+from pandora_data.workdir import SongDir, dumps_json, json_default
 
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
@@ -132,16 +132,8 @@ def _column_numpy(col: pa.ChunkedArray | pa.Array, shape: Sequence[int]) -> np.n
     return col.to_numpy(zero_copy_only=False)
 
 
-def _json_default(o: Any) -> Any:
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def _dump_json(obj: Any) -> str:
-    return json.dumps(obj, indent=2, default=_json_default) + "\n"
+    return dumps_json(obj)
 
 
 def _write_small_parquet(table: pa.Table, path: Path) -> None:
@@ -369,7 +361,7 @@ def _write_into(root: Path, episodes: Iterable[tuple[dict[str, np.ndarray], Epis
                 "dataset_from_index": index, "dataset_to_index": index + n,
                 "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
                 "song_id": meta.song_id, "source": meta.source, "license": meta.license,
-                "meta": json.dumps(meta.extra, sort_keys=True, default=_json_default),
+                "meta": json.dumps(meta.extra, sort_keys=True, default=json_default),
             })
             index += n
     finally:

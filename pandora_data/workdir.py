@@ -172,11 +172,17 @@ def write_text(dest: Path | str, text: str) -> None:
     write_bytes(dest, text.encode())
 
 
+def dumps_json(obj: Any) -> str:
+    """Indented JSON with numpy values and paths converted, newline-terminated."""
+    return json.dumps(obj, indent=2, sort_keys=False, default=json_default) + "\n"
+
+
 def write_json(dest: Path | str, obj: Any) -> None:
-    write_text(dest, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    write_text(dest, dumps_json(obj))
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy values and paths."""
     # numpy scalars/arrays show up in reports all the time; converting here keeps stages simple.
     if hasattr(o, "tolist"):
         return o.tolist()

@@ -72,6 +72,8 @@ def rollout(
     eta: float | None = None,
     seed: int = 0,
     on_frame: Callable[[SongEnv], None] | None = None,
+    on_chunk: Callable[[torch.Tensor, np.ndarray], None] | None = None,
+    generator: torch.Generator | None = None,
 ) -> RolloutResult:
     """Plays one episode with the policy in the loop (or the nominal alone when ``policy=None``).
 
@@ -84,10 +86,13 @@ def rollout(
         eta: DDIM eta (default: the policy's, 0 = deterministic).
         seed: RNG seed for the initial DDIM noise.
         on_frame: called after every step (e.g. a video recorder).
+        on_chunk: called with each chunk's conditioning (1, C) and normalised sample (Tp, A)
+            (fine-tuning learns from them).
+        generator: RNG for the DDIM noise (default: a fresh one seeded with ``seed``).
     """
     residual = policy.config.residual if policy is not None else True
     actions = ResidualActions(nominal, residual)
-    gen = torch.Generator().manual_seed(seed)
+    gen = generator if generator is not None else torch.Generator().manual_seed(seed)
     obs = env.reset()
     n = env.num_steps
     h = policy.config.horizons if policy is not None else None
@@ -110,8 +115,12 @@ def rollout(
                 window = [window[0]] * (h.n_obs - len(window)) + window  # pad like training
                 frames = {k: np.stack([f[k] for f in window]) for k in window[-1]}
                 ts = time.perf_counter()
-                pred = policy.predict(frames, ddim_steps, eta, gen)
+                cond = policy.cond_from_frames(frames)
+                y = policy.sample_normalized(cond, ddim_steps, eta, gen)[0].float().cpu().numpy()
+                pred = policy.normalizer.features["target"].unnormalize(y)
                 policy_s += time.perf_counter() - ts
+                if on_chunk is not None:
+                    on_chunk(cond, y)
                 chunk = pred[h.n_obs - 1 : h.n_obs - 1 + h.n_act]
                 ci, chunks = 0, chunks + 1
             a = actions(t, chunk[ci])

@@ -23,7 +23,6 @@ directory in the same format as ``pandora train`` (loadable by ``pandora eval``)
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.workdir import write_json
 
 from .data import FINGERTIPS, NOMINAL, open_shards
-from .env import ResidualActions, SongEnv, StepRecord, episode_midi, temp_midi_dir
+from .env import SongEnv, StepRecord, episode_midi, temp_midi_dir
 from .evaluate import rollout, select_episodes
 from .policy import EMA, DiffusionPolicy, load_policy, save_policy
 from .rewards.composite import RewardWeights, Rollout, score_chunks, score_rollout
@@ -88,41 +87,20 @@ def _sample_rollout(
     eta: float,
     gen: torch.Generator,
 ) -> tuple[StepRecord, np.ndarray, np.ndarray]:
-    """A receding-horizon rollout (as :func:`pandora_policy.evaluate.rollout`) that also keeps,
-    per chunk, the conditioning and the sampled normalised chunk.
+    """A receding-horizon rollout (:func:`pandora_policy.evaluate.rollout`) that also keeps, per
+    chunk, the conditioning and the sampled normalised chunk.
 
     Returns:
         (physics record, conds (n_chunks, C), chunks (n_chunks, Tp, A)).
     """
-    h = policy.config.horizons
-    actions = ResidualActions(nominal, policy.config.residual)
-    unnorm = policy.normalizer.features["target"].unnormalize
-    obs = env.reset()
-    history: deque[dict[str, np.ndarray]] = deque(maxlen=h.n_obs)
     conds, samples = [], []
-    chunk, ci = None, 0
-    for t in range(env.num_steps):
-        frame = dict(obs)
-        if policy.config.use_fingertips:
-            if human is None:
-                raise PandoraError("this policy needs observation.fingertips in the episode")
-            frame[FINGERTIPS] = human[min(t, len(human) - 1)]
-        history.append(frame)
-        if chunk is None or ci >= h.n_act:
-            window = list(history)
-            window = [window[0]] * (h.n_obs - len(window)) + window  # pad like training
-            frames = {k: np.stack([f[k] for f in window]) for k in window[-1]}
-            cond = policy.cond_from_frames(frames)
-            y = policy.sample_normalized(cond, steps, eta, gen)[0].float().cpu().numpy()
-            conds.append(cond[0].cpu().numpy())
-            samples.append(y)
-            chunk = unnorm(y)[h.n_obs - 1 : h.n_obs - 1 + h.n_act]
-            ci = 0
-        obs, done = env.step(actions(t, chunk[ci]))
-        ci += 1
-        if done:
-            break
-    return env.record(), np.stack(conds), np.stack(samples)
+
+    def keep(cond: torch.Tensor, y: np.ndarray) -> None:
+        conds.append(cond[0].cpu().numpy())
+        samples.append(y)
+
+    res = rollout(env, nominal, policy, human, steps, eta, on_chunk=keep, generator=gen)
+    return res.record, np.stack(conds), np.stack(samples)
 
 
 def _as_rollout(rec: StepRecord, song: _Song) -> Rollout:
