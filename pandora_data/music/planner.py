@@ -356,8 +356,8 @@ def assign_fingers_hand(u: np.ndarray, black: np.ndarray, onset: np.ndarray, off
         dt: seconds per step (for travel speeds).
     """
     out: dict[int, int] = {}
-    if not chords:
-        return out
+    if not chords:  # this hand plays nothing
+        return out, 0.0
     states_per_chord = [_combos(len(c)) for c in chords]
     emis = [np.array([_shape_cost(cb, u[c], black[c]) for cb in cbs])
             for c, cbs in zip(chords, states_per_chord, strict=True)]

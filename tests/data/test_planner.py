@@ -156,3 +156,12 @@ def test_given_fingers_are_kept_and_big_chords_do_not_fail():
     chord = from_arrays(list(range(48, 72, 2)), [0.0] * 12, [1.0] * 12)  # 12 notes at once
     p = plan(chord, 0.05)
     assert (p.finger >= 0).all()
+
+
+def test_one_handed_melody_leaves_the_other_hand_idle():
+    from pandora_data.music.midi import from_arrays
+    from pandora_data.music.planner import plan
+
+    song = from_arrays([72, 74, 76, 77], [0.0, 0.4, 0.8, 1.2], [0.35, 0.75, 1.15, 1.6])
+    p = plan(song, 0.05)
+    assert (p.finger >= 0).all() and len(set(p.hand.tolist())) == 1
