@@ -14,6 +14,7 @@ console = Console(stderr=True, highlight=False)
 # Third-party import noise (GLFW without a display, pydub without ffmpeg) is not the user's concern.
 warnings.filterwarnings("ignore", module="glfw")
 warnings.filterwarnings("ignore", module="pydub")
+warnings.filterwarnings("ignore", message=".*audioop.*", category=DeprecationWarning)
 
 
 @contextlib.contextmanager

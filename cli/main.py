@@ -15,6 +15,7 @@ from typing import Any
 import typer
 from rich.console import Console
 
+from cli.common import console as _err  # also silences third-party import noise
 from pandora_data.errors import PandoraError
 
 app = typer.Typer(
@@ -25,7 +26,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 _console = Console()
-_err = Console(stderr=True)
 
 
 def _user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -126,7 +126,9 @@ def _is_rank0() -> bool:
 def eval_(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Run directory from `pandora train`."),
     dataset: Path = typer.Option(..., "--dataset", help="Shard store with the songs."),
-    songs: str | None = typer.Option(None, help="Comma-separated song ids (default: all)."),
+    songs: str | None = typer.Option(
+        None, help="Comma-separated song ids (default: all); a MIDI path or robopianist:<file> "
+        "with no episode gets its nominal from the MIDI-only planner + IK."),
     no_residual: bool = typer.Option(False, "--no-residual",
                                      help="Expect an absolute-action (ablation) checkpoint."),
     ddim_steps: int | None = typer.Option(None, help="DDIM steps (default: the checkpoint's)."),

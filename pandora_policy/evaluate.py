@@ -171,19 +171,55 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def is_midi_source(song: str) -> bool:
+    """A --songs entry naming a MIDI (path, URL or robopianist:<file>) rather than a song id."""
+    from pandora_data.manifest import ROBOPIANIST_SCHEME
+
+    return song.startswith(ROBOPIANIST_SCHEME) or song.lower().split("?")[0].endswith(
+        (".mid", ".midi"))
+
+
 def select_episodes(reader: Any, songs: Sequence[str] | None) -> list[int]:
-    """Episode indices to evaluate: the first episode of each requested song (default: all)."""
+    """Episode indices to evaluate: the first episode of each requested song (default: all).
+
+    Entries that name a MIDI file (see :func:`is_midi_source`) are skipped here: they have no
+    episode and are planned by :func:`planned_episode`.
+    """
     ids = reader.song_ids()
     first: dict[str, int] = {}
     for i, s in enumerate(ids):
         first.setdefault(s, i)
     if not songs:
         return list(first.values())
-    missing = [s for s in songs if s not in first]
+    missing = [s for s in songs if s not in first and not is_midi_source(s)]
     if missing:
         raise PandoraError(f"--songs: {', '.join(missing)} not in the dataset; it has "
-                           f"{', '.join(first)}")
-    return [first[s] for s in songs]
+                           f"{', '.join(first)} (or give a MIDI path/URL to plan it)")
+    return [first[s] for s in songs if s in first]
+
+
+def planned_episode(midi: str, workdir: Path) -> tuple[str, dict[str, np.ndarray], Path]:
+    """(song id, episode columns, aligned MIDI) of a song with no episode in the dataset.
+
+    The MIDI-only planner and the IK retargeting of ``pandora-data`` give its nominal, through the
+    same stage code (fetch, align, retarget) that builds datasets.
+    """
+    from pandora_data import runner
+    from pandora_data.manifest import ROBOPIANIST_SCHEME, Song, single
+    from pandora_data.tables import read_table
+    from pandora_data.workdir import SongDir
+
+    if midi.startswith(ROBOPIANIST_SCHEME):
+        stem = Path(midi[len(ROBOPIANIST_SCHEME):]).stem
+        song = Song(id="".join(c if c.isalnum() else "-" for c in stem.lower()).strip("-"), midi=midi)
+    else:
+        (song,) = single(midi, None)
+    (res,) = runner.run_songs([song], workdir, ["fetch", "align", "retarget"], show_progress=False)
+    if not res.ok:
+        raise PandoraError(f"--songs {midi}: could not plan a nominal ({res.error})")
+    wd = SongDir.of(workdir, song.id)
+    cols, _ = read_table(wd.episode)
+    return song.id, cols, wd.aligned_midi
 
 
 def _mean(rows: list[dict], key: str) -> dict:
@@ -255,11 +291,18 @@ def evaluate(
     out = Path(out_dir) if out_dir is not None else Path(checkpoint) / EVAL_DIR
     rows = []
     with temp_midi_dir() as tmp:
-        for i in episodes:
-            meta = reader.episode_meta(i)
-            song = meta["song_id"]
-            frames = reader.episode(i)
-            env = SongEnv(episode_midi(meta, tmp))
+        for item in list(episodes) + [s for s in (songs or []) if is_midi_source(s)]:
+            if isinstance(item, str):
+                say(f"{item}: no episode in the dataset; planning its nominal (MIDI-only planner)")
+                song, frames, midi = planned_episode(item, Path(tmp) / "planned")
+                i = None
+                env = SongEnv(midi)
+            else:
+                i = item
+                meta = reader.episode_meta(i)
+                song = meta["song_id"]
+                frames = reader.episode(i)
+                env = SongEnv(episode_midi(meta, tmp))
             nominal = frames[NOMINAL]
             human = frames.get(FINGERTIPS)
             say(f"{song}: nominal rollout ({env.num_steps} steps)")

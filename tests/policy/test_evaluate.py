@@ -68,6 +68,14 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
 
     with pytest.raises(PandoraError, match="not in the dataset"):
         evaluate(run, shards, songs=["nope"])
+
+    # A song with no episode: its nominal comes from the MIDI-only planner + IK retargeting.
+    unseen = tmp_path / "unseen.mid"
+    unseen.write_bytes(midi.read_bytes())
+    planned = evaluate(run, shards, songs=["two-second", str(unseen)], out_dir=tmp_path / "ev2")
+    assert [r["song"] for r in planned["songs"]] == ["two-second", "unseen"]
+    assert planned["songs"][1]["episode"] is None and planned["songs"][1]["steps"] >= 38
+    assert 0.0 <= planned["songs"][1]["nominal"]["onset_f1"] <= 1.0
     with pytest.raises(PandoraError, match="residual"):
         evaluate(run, shards, no_residual=True)
 
