@@ -203,7 +203,7 @@ class MinkHandsIK:
                            lm_damping=_FRAME_LM_DAMPING)
             for s in self.scene.fingertip_sites
         ]
-        self.rest_q = self._rest_pose()
+        self.rest_q = _rest_pose(self.scene.model)
         cost = np.full(model.nv, _POSTURE_COST)
         self._ty_qpos = np.array([self.scene.joint_qpos(n[-1]) for n in self.scene.joint_names])
         cost[self.scene.tx_qpos] = _FOREARM_POSTURE_COST  # nq == nv: hinges and slides only
@@ -234,17 +234,6 @@ class MinkHandsIK:
             self.separation,
         ]
         self.reset()
-
-    def _rest_pose(self) -> np.ndarray:
-        """A relaxed playing posture: finger flexion joints part-way into their range."""
-        model = self.scene.model
-        q = np.zeros(model.nq)
-        for j in range(model.njnt):
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
-            if name.endswith(_CURLED_JOINTS):
-                lo, hi = model.jnt_range[j]
-                q[model.jnt_qposadr[j]] = lo + _REST_CURL * (hi - lo)
-        return q
 
     def reset(self, q: np.ndarray | None = None) -> None:
         """Restarts the warm start from ``q`` (default: the rest pose)."""

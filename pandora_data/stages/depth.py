@@ -23,12 +23,21 @@ Inputs are hands.parquet (track) and keyboard.json (calibrate). For every frame 
      height above the keys (:data:`KNUCKLE_HEIGHT_M`);
   3. the key-top plane: a fingertip cannot go below the white key top minus the key travel.
 
-Sources 1 and 2 are combined by inverse-variance weighting; 3 clamps the result.
+Sources 1 and 2 are combined by inverse-variance weighting. Their heights carry a per-hand bias
+(the knuckles' true height is unknown, MediaPipe's depth is coarse), typically leaving a pressing
+finger centimetres above the keys, so a **height calibration** follows: per finger, a robust low
+percentile (:data:`_CALIB_PERCENTILE`) of its height above the top of the key under it, over the
+frames where it is over the keyboard, is taken as the moment it rests on / presses the key, and
+the finger's heights are shifted so that percentile sits on the key top (:func:`height_shifts`).
+A finger rarely over the keys takes its hand's shift. Source 3 then clamps the result.
 
 Report keys: ``backend``, ``stride``, ``frames``, ``valid_fraction`` (share of the 10 x frames
 fingertip slots that are valid), ``valid_per_finger`` (10 counts), ``plane_fit_residual_m`` (median
 per-frame RMS height residual of the keyboard fit, None for the plane backend), ``plane_fit``
-(details), ``camera`` (what was recovered from the homography), ``height_above_keys_m``.
+(details), ``camera`` (what was recovered from the homography), ``height_above_keys_m``
+(p5/p50/p95 of the final heights above the white key tops), ``height_above_keys_raw_m`` (the
+same before the height calibration), ``height_shift_m`` (10 shifts added to each finger's z, m),
+``height_shift_source`` (10 of "finger" | "hand" | "none"), ``height_calibration`` (details).
 """
 
 from __future__ import annotations
@@ -68,6 +77,19 @@ KEY_TRAVEL_M = 0.01
 _SIGMA_MEDIAPIPE_M = 0.015  # typical error of MediaPipe-shape heights (its depth is coarse)
 _SIGMA_DEPTH_FLOOR_M = 0.004  # a calibrated depth map is never better than this
 _MAX_OFF_KEYBOARD_M = 0.3  # a pad further than this outside the keyboard's box is not a fingertip
+
+# -- height calibration ----------------------------------------------------------------------
+# The lowest heights a finger reaches over the keys are when it rests on or presses a key. A low
+# percentile rather than the minimum, so that tracking outliers below the keys do not set it.
+_CALIB_PERCENTILE = 5.0
+# Where that percentile is put, relative to the top of the key under the finger (m): on the top.
+# Frames below the percentile then go down into the key's travel (clamped at its bottom).
+_CALIB_TARGET_M = 0.0
+# A finger needs this many frames over the keys (~1 s at 30 fps) for its own shift; fewer, and
+# its low percentile is not a press but noise: it takes its hand's shift.
+_CALIB_MIN_FRAMES = 30
+# A hand's shift when none of its fingers has its own: pooled frames, needing this many.
+_CALIB_MIN_HAND_FRAMES = 60
 
 # -- keyboard fit ----------------------------------------------------------------------------
 _MAX_FIT_PIXELS = 20000  # keyboard pixels used per frame (a deterministic subsample)
@@ -429,6 +451,87 @@ def mediapipe_heights(landmarks_px: np.ndarray, landmarks_z: np.ndarray, world: 
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN where a hand is absent
         rel = np.nanmean(both, axis=0)
     return KNUCKLE_HEIGHT_M + rel @ np.asarray(up_cam, dtype=float)
+
+
+# ============================================================================================
+# Height calibration against the key tops
+# ============================================================================================
+def key_top_under(xy: np.ndarray) -> np.ndarray:
+    """(...) key-top height (m) of the key under piano points (..., 2), NaN off the keyboard.
+
+    Black keys are tested first (they lie over the white keys' back ends).
+    """
+    geo = piano.geometry()
+    xy = np.asarray(xy, dtype=float)
+    out = np.full(xy.shape[:-1], np.nan)
+    for black in (False, True):  # black last: it overrides the white key under it
+        sel = geo.is_black == black
+        c, h = geo.center[sel, :2], geo.half_size[sel, :2]
+        hit = (np.abs(xy[..., None, :] - c) <= h).all(axis=-1).any(axis=-1)
+        out[hit] = float(geo.top_z[sel][0])
+    return out
+
+
+def height_shifts(z: np.ndarray, xy: np.ndarray, ok: np.ndarray
+                  ) -> tuple[np.ndarray, list[str], dict[str, Any]]:
+    """Per-finger z shifts that put each finger's low heights over the keys on the key tops.
+
+    For each finger, ``d = z - top(key under xy)`` over the frames where it is ``ok`` and over a
+    key; the shift is ``_CALIB_TARGET_M - percentile(d, _CALIB_PERCENTILE)``. A finger with fewer
+    than :data:`_CALIB_MIN_FRAMES` such frames takes its hand's shift: the median of its hand's
+    calibrated fingers, else the low percentile of the hand's pooled frames (at least
+    :data:`_CALIB_MIN_HAND_FRAMES`), else no shift.
+
+    Args:
+        z: (n, 10) fingertip pad heights (m, piano z), before the key-travel clamp.
+        xy: (n, 10, 2) their piano-frame (x, y) (m).
+        ok: (n, 10) bool, usable samples.
+
+    Returns:
+        ``(shift (10,) m, source (10,) "finger" | "hand" | "none", figures)``.
+    """
+    top = key_top_under(xy)
+    d = np.where(ok & np.isfinite(top) & np.isfinite(z), z - top, np.nan)
+    counts = np.isfinite(d).sum(axis=0)
+    shift = np.zeros(10)
+    source = ["none"] * 10
+    own = counts >= _CALIB_MIN_FRAMES
+    for f in np.nonzero(own)[0]:
+        col = d[:, f]
+        shift[f] = _CALIB_TARGET_M - float(np.percentile(col[np.isfinite(col)], _CALIB_PERCENTILE))
+        source[f] = "finger"
+    hand_shift: list[float | None] = []
+    for first in (0, 5):
+        sl = slice(first, first + 5)
+        hs: float | None = None
+        if own[sl].any():
+            hs = float(np.median(shift[sl][own[sl]]))
+        else:
+            pooled = d[:, sl][np.isfinite(d[:, sl])]
+            if pooled.size >= _CALIB_MIN_HAND_FRAMES:
+                hs = _CALIB_TARGET_M - float(np.percentile(pooled, _CALIB_PERCENTILE))
+        hand_shift.append(hs)
+        if hs is not None:
+            for f in range(first, first + 5):
+                if not own[f]:
+                    shift[f], source[f] = hs, "hand"
+    figures = {
+        "percentile": _CALIB_PERCENTILE,
+        "target_above_key_top_m": _CALIB_TARGET_M,
+        "min_frames": _CALIB_MIN_FRAMES,
+        "frames_over_keys": [int(c) for c in counts],
+        "hand_shift_m": [None if h is None else round(h, 4) for h in hand_shift],
+    }
+    return shift, source, figures
+
+
+def _height_percentiles(z: np.ndarray, valid: np.ndarray, ref: float) -> dict[str, float] | None:
+    h = z[valid] - ref
+    h = h[np.isfinite(h)]
+    if not h.size:
+        return None
+    return {q: round(float(np.percentile(h, p)), 4) for q, p in (("p5", 5), ("p50", 50),
+                                                                  ("p95", 95))}
 
 
 # ============================================================================================
