@@ -15,6 +15,15 @@ console = Console(stderr=True, highlight=False)
 warnings.filterwarnings("ignore", module="glfw")
 warnings.filterwarnings("ignore", module="pydub")
 warnings.filterwarnings("ignore", message=".*audioop.*", category=DeprecationWarning)
+# dm_control's composer prepends simplefilter("always", DeprecationWarning) when imported, which
+# beats the filters above; pydub (imported later by robopianist) would then warn about audioop on
+# every run. Importing it once here, silenced, caches the module before that happens.
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    try:
+        import pydub.utils  # noqa: F401
+    except ImportError:
+        pass
 
 
 @contextlib.contextmanager

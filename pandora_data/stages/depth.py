@@ -84,7 +84,7 @@ _MAX_OFF_KEYBOARD_M = 0.3  # a pad further than this outside the keyboard's box 
 _CALIB_PERCENTILE = 5.0
 # Where that percentile is put, relative to the top of the key under the finger (m): on the top.
 # Frames below the percentile then go down into the key's travel (clamped at its bottom).
-_CALIB_TARGET_M = 0.0
+_CALIB_TARGET_M = -0.005
 # A finger needs this many frames over the keys (~1 s at 30 fps) for its own shift; fewer, and
 # its low percentile is not a press but noise: it takes its hand's shift.
 _CALIB_MIN_FRAMES = 30
@@ -583,6 +583,8 @@ def _options(ctx: StageContext) -> dict[str, Any]:
         "stride": stride,
         "batch": int(ctx.opt("depth.batch", depth_backends.DEFAULT_BATCH)),
         "device": str(ctx.opt("depth.device", "auto")),
+        "calibrate_heights": str(ctx.opt("depth.calibrate_heights", True)).lower()
+        not in ("false", "0", "no", "off"),
     }
 
 
@@ -594,7 +596,8 @@ def _resolved(ctx: StageContext) -> tuple[dict[str, Any], depth_backends.DepthAn
 
 def lift_song(hands: dict[str, np.ndarray], keyboard: dict[str, Any],
               image_size: tuple[int, int], depth_fits: dict[int, dict[str, Any]] | None = None,
-              stride: int = 1) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+              stride: int = 1, calibrate: bool = True
+              ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Lifts every frame's fingertips to 3D (the stage's computation, without file I/O).
 
     Args:
@@ -604,6 +607,7 @@ def lift_song(hands: dict[str, np.ndarray], keyboard: dict[str, Any],
         depth_fits: per net-frame row index, ``{"heights": (10,) depth-map heights of the fingertip
             pads (m, NaN unknown), "residual_m": float}``; None for the plane backend.
         stride: the net's frame stride (for the report only).
+        calibrate: apply the per-finger height calibration (:func:`height_shifts`).
 
     Returns:
         ``(fingertips (n, 10, 3) float32, valid (n, 10) bool, figures)``.
@@ -634,22 +638,35 @@ def lift_song(hands: dict[str, np.ndarray], keyboard: dict[str, Any],
     if depth_fits:
         z, fused_frames = _fuse_depth(z_mp, present, depth_fits)
     z_min = white_top - KEY_TRAVEL_M
-    z = np.where(np.isfinite(z), np.maximum(z, z_min), np.nan)
     xy_plane = apply_homography(H, pads_px)
-    pts = lift_to_height(xy_plane, z, white_top, camera)
     lo = np.array([geo.back_x.min(), geo.center[:, 1].min() - geo.half_size[:, 1].max()])
     hi = np.array([geo.front_x.max(), geo.center[:, 1].max() + geo.half_size[:, 1].max()])
-    near = ((pts[..., :2] >= lo - _MAX_OFF_KEYBOARD_M)
-            & (pts[..., :2] <= hi + _MAX_OFF_KEYBOARD_M)).all(axis=-1)
-    valid = present & np.isfinite(pts).all(axis=-1) & near
+
+    def place(zz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zz = np.where(np.isfinite(zz), np.maximum(zz, z_min), np.nan)
+        p = lift_to_height(xy_plane, zz, white_top, camera)
+        near = ((p[..., :2] >= lo - _MAX_OFF_KEYBOARD_M)
+                & (p[..., :2] <= hi + _MAX_OFF_KEYBOARD_M)).all(axis=-1)
+        return p, present & np.isfinite(p).all(axis=-1) & near
+
+    # First pass with the raw heights: where each finger is over the keys (parallax moves x, y
+    # with z, by far less than a key), and the raw heights for the report.
+    pts, valid = place(z)
+    raw_heights = _height_percentiles(pts[..., 2], valid, white_top)
+    shift, source, calib = np.zeros(10), ["none"] * 10, None
+    if calibrate:
+        # the unclamped heights: a clamp would hide a bias below the keys
+        shift, source, calib = height_shifts(z, pts[..., :2], valid)
+        pts, valid = place(z + shift[None, :])
     pts[~valid] = np.nan
-    heights = pts[..., 2][valid] - white_top
     figures = {
         "camera": camera.as_dict() if camera is not None else None,
         "depth_fused_frames": int(fused_frames),
-        "height_above_keys_m": (
-            {q: round(float(np.percentile(heights, p)), 4)
-             for q, p in (("p5", 5), ("p50", 50), ("p95", 95))} if heights.size else None),
+        "height_above_keys_m": _height_percentiles(pts[..., 2], valid, white_top),
+        "height_above_keys_raw_m": raw_heights,
+        "height_shift_m": [round(float(v), 4) for v in shift],
+        "height_shift_source": source,
+        "height_calibration": calib,
     }
     return pts.astype(np.float32), valid, figures
 
@@ -792,7 +809,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
             ctx.log(f"depth: the keyboard fit failed on {pf['frames_failed']} of "
                     f"{pf['frames_run']} depth frames; z there comes from MediaPipe + the plane")
         name = backend.name
-    pts, valid, figures = lift_song(hands, kb, size, fits, o["stride"])
+    pts, valid, figures = lift_song(hands, kb, size, fits, o["stride"],
+                                    calibrate=o["calibrate_heights"])
     n = len(hands["frame_index"])
     per_finger = valid.sum(axis=0)
     report = {
@@ -808,7 +826,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
     meta = {"backend": name, "stride": report["stride"], "width": size[0], "height": size[1],
             "fps": hmeta.get("fps"), "plane_fit_residual_m": fit_fig["plane_fit_residual_m"],
             "plane_fit": fit_fig["plane_fit"], "camera": figures["camera"],
-            "pad_fraction": PAD_FRACTION}
+            "pad_fraction": PAD_FRACTION, "height_shift_m": figures["height_shift_m"],
+            "height_shift_source": figures["height_shift_source"],
+            "height_calibration": figures["height_calibration"]}
     tables.write_table(ctx.wd.fingertips, {
         "frame_index": np.asarray(hands["frame_index"], dtype=np.int64),
         "timestamp": np.asarray(hands["timestamp"], dtype=np.float64),
@@ -833,7 +853,8 @@ def _params(ctx: StageContext) -> dict[str, Any]:
     return {"backend": backend.name if backend is not None else "plane",
             "weights": str(backend.weights) if backend is not None else None,
             "stride": o["stride"] if backend is not None else None,
-            "pad_fraction": PAD_FRACTION}
+            "pad_fraction": PAD_FRACTION, "calibrate_heights": o["calibrate_heights"],
+            "calibration": [_CALIB_PERCENTILE, _CALIB_TARGET_M, _CALIB_MIN_FRAMES]}
 
 
 STAGE = StageSpec(

@@ -191,11 +191,20 @@ def _hand_3d(y0: float, side: str, tip_z: np.ndarray, lift: float = 0.0) -> np.n
 
 
 def _hands_columns(n: int, present_right: np.ndarray | None = None,
-                   right_tips: np.ndarray | None = None) -> tuple[dict, list[np.ndarray]]:
-    """hands.parquet columns for n frames; returns (columns, per-frame true pads (10, 3))."""
+                   right_tips: np.ndarray | None = None, left_tips: np.ndarray | None = None,
+                   lift: float = 0.0) -> tuple[dict, list[np.ndarray]]:
+    """hands.parquet columns for n frames; returns (columns, per-frame true pads (10, 3)).
+
+    ``right_tips`` / ``left_tips``: (5,) or per-frame (n, 5) tip centre-line heights; ``lift``
+    raises the true knuckles above :data:`stage.KNUCKLE_HEIGHT_M` (negative: lower), which the
+    MediaPipe-shape heights cannot see, so they come out biased by ``-lift``.
+    """
     K, R, t = _camera()
     tips_r = right_tips if right_tips is not None else np.array([0.035, 0.03, 0.05, 0.04, 0.045])
-    tips_l = np.array([0.04, WHITE_TOP + HALF_T, 0.05, 0.06, 0.04])
+    tips_l = left_tips if left_tips is not None else np.array([0.04, WHITE_TOP + HALF_T, 0.05,
+                                                               0.06, 0.04])
+    tips_r = np.broadcast_to(tips_r, (n, 5))
+    tips_l = np.broadcast_to(tips_l, (n, 5))
     cols: dict[str, list] = {"frame_index": [], "timestamp": []}
     for sd in tables.HAND_SIDES:
         for c in ("present", "filled", "score", "landmarks_px", "landmarks_z", "world"):
@@ -206,8 +215,8 @@ def _hands_columns(n: int, present_right: np.ndarray | None = None,
         cols["frame_index"].append(i)
         cols["timestamp"].append(i / 30.0)
         pads = np.full((10, 3), np.nan)
-        for sd, y0, tz in (("right", 0.2 + 0.002 * i, tips_r), ("left", -0.2, tips_l)):
-            P = _hand_3d(y0, sd, tz)
+        for sd, y0, tz in (("right", 0.2 + 0.002 * i, tips_r[i]), ("left", -0.2, tips_l[i])):
+            P = _hand_3d(y0, sd, tz, lift=lift)
             uv, zc = _project(P)
             pc = P @ R.T + t
             present = bool(pres_r[i]) if sd == "right" else True
@@ -245,6 +254,61 @@ def test_plane_constraint_clamps_below_key_travel():
     pts, valid, _ = stage.lift_song(cols, _keyboard(), (W, H))
     assert valid[:, :5].all()
     np.testing.assert_allclose(pts[:, :5, 2], WHITE_TOP - stage.KEY_TRAVEL_M, atol=1e-6)
+
+
+def _pressing_tips(n: int, phase: float) -> np.ndarray:
+    """(n, 5) tip centre lines that come down onto the white key tops (pad on the top) every
+    20 frames and rise up to 3 cm between, each finger at its own phase."""
+    i = np.arange(n)[:, None] + 4.0 * np.arange(5)[None, :] + phase
+    return WHITE_TOP + HALF_T + 0.03 * (0.5 - 0.5 * np.cos(2 * np.pi * i / 20.0))
+
+
+def test_height_calibration_removes_a_known_bias():
+    n, bias = 60, 0.025
+    # the real knuckles sit 25 mm lower than the nominal knuckle height MediaPipe heights assume,
+    # so every tracked fingertip comes out 25 mm too high
+    cols, truth = _hands_columns(n, right_tips=_pressing_tips(n, 0.0),
+                                 left_tips=_pressing_tips(n, 7.0), lift=-bias)
+    truth = np.stack(truth)
+    raw, valid_r, _ = stage.lift_song(cols, _keyboard(), (W, H), calibrate=False)
+    pts, valid, fig = stage.lift_song(cols, _keyboard(), (W, H))
+    assert valid.all() and valid_r.all()
+    assert np.median(raw[..., 2] - truth[..., 2]) == pytest.approx(bias, abs=0.004)
+    err = pts[..., 2] - truth[..., 2]
+    assert np.abs(np.median(err, axis=0)).max() < 0.003  # the bias is gone, per finger
+    assert np.abs(err).max() < 0.006
+    assert np.abs(pts[..., :2] - truth[..., :2]).max() < 0.006  # parallax redone at the new z
+    assert fig["height_shift_source"] == ["finger"] * 10
+    np.testing.assert_allclose(fig["height_shift_m"], -bias, atol=0.003)
+    assert fig["height_above_keys_m"]["p5"] < 0.003 < fig["height_above_keys_raw_m"]["p5"]
+
+
+def test_height_shifts_fall_back_to_the_hand():
+    n = 80
+    rng = np.random.default_rng(3)
+    xy = np.zeros((n, 10, 2))
+    xy[..., 0] = 0.05  # on the white keys' front ends
+    xy[..., 1] = np.linspace(-0.3, 0.3, 10)
+    z = WHITE_TOP + 0.02 + rng.uniform(0.0, 0.03, (n, 10))
+    z[:, 1] += 0.01  # the right index sits 1 cm higher still: its own shift
+    ok = np.ones((n, 10), bool)
+    ok[5:, 4] = False  # the right little finger is seen over the keys only 5 times: hand shift
+    ok[:, 5:] = False  # the left hand is never over the keys: no shift
+    xy[:, 3] = [0.5, 0.0]  # the right ring finger is off the keyboard (x past the key fronts)
+    shift, source, fig = stage.height_shifts(z, xy, ok)
+    assert source[:5] == ["finger", "finger", "finger", "hand", "hand"]
+    assert source[5:] == ["none"] * 5 and (shift[5:] == 0).all()
+    assert shift[1] == pytest.approx(-0.03, abs=0.003)
+    assert shift[0] == pytest.approx(-0.02, abs=0.003)
+    assert shift[3] == shift[4] == pytest.approx(np.median(shift[[0, 1, 2]]))
+    assert fig["frames_over_keys"][:5] == [n, n, n, 0, 5]
+    # a black key under the finger: its top is the reference
+    geo = piano.geometry()
+    k = int(piano.black_key_indices()[20])
+    xy_b = np.broadcast_to(geo.center[k, :2], (n, 10, 2))
+    zb = np.full((n, 10), 0.035 + 0.02)
+    sb, _, _ = stage.height_shifts(zb, xy_b, np.ones((n, 10), bool))
+    np.testing.assert_allclose(sb, -0.02, atol=1e-9)
 
 
 def test_depth_fusion_interpolates_the_correction_within_presence_runs():
@@ -358,7 +422,10 @@ def test_stage_end_to_end_plane(tmp_path, monkeypatch):
     assert rep["status"] == "ok" and rep["backend"] == "plane" and rep["frames"] == 8
     assert rep["valid_fraction"] == 1.0 and rep["valid_per_finger"] == [8] * 10
     assert rep["plane_fit_residual_m"] is None and rep["stride"] is None
+    assert len(rep["height_shift_m"]) == 10 and len(rep["height_shift_source"]) == 10
     cols, meta = tables.read_table(wd.fingertips)
+    assert meta["height_shift_m"] == rep["height_shift_m"]
+    assert meta["height_shift_source"] == rep["height_shift_source"]
     assert cols["fingertips"].shape == (8, 10, 3) and cols["valid"].shape == (8, 10)
     assert cols["fingertips"].dtype == np.float32 and meta["backend"] == "plane"
     np.testing.assert_array_equal(cols["frame_index"], np.arange(8))
