@@ -84,7 +84,7 @@ _MAX_OFF_KEYBOARD_M = 0.3  # a pad further than this outside the keyboard's box 
 _CALIB_PERCENTILE = 5.0
 # Where that percentile is put, relative to the top of the key under the finger (m): on the top.
 # Frames below the percentile then go down into the key's travel (clamped at its bottom).
-_CALIB_TARGET_M = -0.005
+_CALIB_TARGET_M = 0.0
 # A finger needs this many frames over the keys (~1 s at 30 fps) for its own shift; fewer, and
 # its low percentile is not a press but noise: it takes its hand's shift.
 _CALIB_MIN_FRAMES = 30
