@@ -27,3 +27,23 @@ def fixtures_dir() -> Path:
     if not FIXTURES.is_dir():
         pytest.skip(f"real media not available: {FIXTURES}")
     return FIXTURES
+
+
+def write_noise_video(path: Path, n: int, width: int, height: int, seed: int = 0,
+                      fps: int = 30) -> Path:
+    """A small mpeg4 video of ``n`` random RGB frames (decodable with PyAV, no hands in it)."""
+    import av
+    import numpy as np
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("mpeg4", rate=fps)
+        s.width, s.height, s.pix_fmt = width, height, "yuv420p"
+        for _ in range(n):
+            img = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    return path

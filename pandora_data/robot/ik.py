@@ -244,25 +244,8 @@ class MinkHandsIK:
         return self.configuration.data.site_xpos[self.site_ids].copy()
 
     def _posture_for(self, targets: np.ndarray) -> np.ndarray:
-        """Rest pose with each forearm placed under the centre of its hand's targets.
-
-        Fingertip tasks alone leave the forearm slides and the wrist trading off freely (the
-        solution drifts along that null space); this prior pins it where a pianist's arm is.
-        """
-        q = self.rest_q.copy()
-        s = self.scene
-        for h in range(2):
-            tips = targets[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
-            tips = tips[~np.isnan(tips).any(axis=1)]
-            if not len(tips):
-                q[s.tx_qpos[h]] = self.configuration.q[s.tx_qpos[h]]
-                q[self._ty_qpos[h]] = self.configuration.q[self._ty_qpos[h]]
-                continue
-            centre = tips.mean(axis=0)
-            q[s.tx_qpos[h]] = (centre[1] - self._rest_tip_centre[h, 1]) * s.tx_axis_y[h]
-            # forearm_ty slides along -x (away from the player) for both hands.
-            q[self._ty_qpos[h]] = self._rest_tip_centre[h, 0] - centre[0]
-        return q
+        return posture_for(targets, self.rest_q, self.configuration.q, self.scene, self._ty_qpos,
+                           self._rest_tip_centre)
 
     def solve(self, targets: np.ndarray, weights: np.ndarray | None = None
               ) -> tuple[np.ndarray, int]:
@@ -471,19 +454,8 @@ class HandsIK:
         return self.data.site_xpos[self.site_ids].copy()
 
     def _posture_for(self, targets: np.ndarray) -> np.ndarray:
-        """Rest pose with each forearm placed under the centre of its hand's targets."""
-        q = self.rest_q.copy()
-        s = self.scene
-        for h in range(2):
-            tips = targets[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
-            tips = tips[~np.isnan(tips).any(axis=1)]
-            if not len(tips):
-                q[s.tx_qpos[h]] = self.q[s.tx_qpos[h]]
-                q[self._ty_qpos[h]] = self.q[self._ty_qpos[h]]
-                continue
-            centre = tips.mean(axis=0)
-            q[s.tx_qpos[h]] = (centre[1] - self._rest_tip_centre[h, 1]) * s.tx_axis_y[h]
-            q[self._ty_qpos[h]] = self._rest_tip_centre[h, 0] - centre[0]
+        q = posture_for(targets, self.rest_q, self.q, self.scene, self._ty_qpos,
+                        self._rest_tip_centre)
         return np.clip(q, self.lo, self.hi)
 
     def _gap_bounds(self, q_post: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -712,6 +684,37 @@ class HandsIK:
 
 FOREARM_TX_SUFFIX = "forearm_tx"
 FOREARM_TY_SUFFIX = "forearm_ty"
+
+
+def posture_for(targets: np.ndarray, rest_q: np.ndarray, current_q: np.ndarray, scene: HandsScene,
+                ty_qpos: np.ndarray, rest_tip_centre: np.ndarray) -> np.ndarray:
+    """Rest pose with each forearm placed under the centre of its hand's targets.
+
+    Fingertip tasks alone leave the forearm slides and the wrist trading off freely (the solution
+    drifts along that null space); this prior pins it where a pianist's arm is. A hand with no
+    target keeps its current forearm position.
+
+    Args:
+        targets: (10, 3) fingertip targets (m), NaN rows for none.
+        rest_q: the rest pose (nq,).
+        current_q: the current configuration (nq,).
+        scene: the hands scene (``tx_qpos``, ``tx_axis_y``).
+        ty_qpos: per hand, the qpos index of forearm_ty.
+        rest_tip_centre: (2, 3) per hand, the fingertips' centre at the rest pose (m).
+    """
+    q = rest_q.copy()
+    for h in range(2):
+        tips = targets[h * FINGERS_PER_HAND:(h + 1) * FINGERS_PER_HAND]
+        tips = tips[~np.isnan(tips).any(axis=1)]
+        if not len(tips):
+            q[scene.tx_qpos[h]] = current_q[scene.tx_qpos[h]]
+            q[ty_qpos[h]] = current_q[ty_qpos[h]]
+            continue
+        centre = tips.mean(axis=0)
+        q[scene.tx_qpos[h]] = (centre[1] - rest_tip_centre[h, 1]) * scene.tx_axis_y[h]
+        # forearm_ty slides along -x (away from the player) for both hands.
+        q[ty_qpos[h]] = rest_tip_centre[h, 0] - centre[0]
+    return q
 
 
 def _rest_pose(model: mujoco.MjModel) -> np.ndarray:

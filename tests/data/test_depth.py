@@ -17,6 +17,7 @@ from pandora_data.runner import StageContext
 from pandora_data.stages import depth as stage
 from pandora_data.vision import depth as backends
 from pandora_data.workdir import SongDir, write_json
+from tests.conftest import write_noise_video
 
 W, H = 640, 320
 FOCAL = 0.8 * W
@@ -450,26 +451,10 @@ def test_stage_bad_keyboard_is_one_clear_line(tmp_path, monkeypatch):
     assert not wd.fingertips.exists()
 
 
-def _write_video(path: Path, n: int) -> None:
-    import av
-
-    rng = np.random.default_rng(2)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as c:
-        s = c.add_stream("mpeg4", rate=30)
-        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
-        for _ in range(n):
-            img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                c.mux(p)
-        for p in s.encode():
-            c.mux(p)
-
-
 def test_stage_end_to_end_depth_anything(tmp_path, tiny_weights, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     song, wd = _song_dir(tmp_path, n=8)
-    _write_video(wd.video_path("mp4"), 8)
+    write_noise_video(wd.video_path("mp4"), n=8, width=W, height=H, seed=2)
     opts = {"depth.backend": "auto", "depth.weights": str(tiny_weights), "depth.stride": 3,
             "depth.batch": 2, "depth.device": "cpu"}
     steps: list[int] = []

@@ -12,24 +12,9 @@ from pandora_data import tables, viz
 from pandora_data.errors import PandoraError
 from pandora_data.manifest import Song
 from pandora_data.workdir import SongDir, write_json
+from tests.conftest import write_noise_video
 
 W, H, N = 96, 64, 12
-
-
-def _write_video(path: Path, n: int) -> None:
-    import av
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(0)
-    with av.open(str(path), "w") as c:
-        s = c.add_stream("mpeg4", rate=30)
-        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
-        for _ in range(n):
-            img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                c.mux(p)
-        for p in s.encode():
-            c.mux(p)
 
 
 def _hands(n: int) -> dict[str, np.ndarray]:
@@ -83,7 +68,7 @@ def _entity_rows(rrd: Path) -> tuple[Counter, set[str]]:
 
 def test_log_song_video_song_to_rrd(tmp_path):
     wd = SongDir.of(tmp_path, "clip")
-    _write_video(wd.video_path("mp4"), N)
+    write_noise_video(wd.video_path("mp4"), n=N, width=W, height=H, seed=0)
     tables.write_table(wd.hands, _hands(N), meta={"width": W, "height": H, "fps": 30.0})
     write_json(wd.keyboard, _keyboard())
     ft, valid = _fingertips(N)
