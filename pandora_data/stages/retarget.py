@@ -17,7 +17,9 @@ Two actions per step:
   and lifts straight off after. Holds that would keep a hand from leaping to its next onset
   are released early (:func:`release_for_jumps`), and presses the IK cannot reach
   (``retarget.drop_mm``) are dropped instead of spreading their error over the hand. The
-  feed-forward starts from RoboPianist's zero pose.
+  feed-forward starts from RoboPianist's zero pose. While a hand presses nothing, its forearm
+  is held where the IK puts it ``retarget.forearm_lead_steps`` steps later
+  (:func:`preposition_forearm`), so the lagging slides start a leap as soon as the hand is free.
   During the replay (:class:`_Expert`, RoboPianist ``replay``'s controller hook) each step adds an
   integral term on the forearm slides (``retarget.forearm_ki``) and re-solves the IK of the step
   when the physics showed a finger touching a key it must not play (lift it, or nudge a pressing
@@ -47,6 +49,11 @@ _DEFAULT_HOVER_WEIGHT = 0.2
 # Weight of the servo lead in the forearm path plan (see plan_forearm). Off by default: on
 # nocturne its effect (+-0.05 onset F1) was within the run-to-run spread of small changes.
 _FOREARM_EFFORT = 0.0
+# While a hand is free, its forearm heads for where the IK puts it this many steps later (see
+# preposition_forearm). Nocturne onset F1 at 0 correction passes: 0.350 (off), 0.353 (2),
+# 0.402 (3), 0.406 (4), 0.348 (6); twinkle 0.943 at 3 and 4. (Shifting all forearm commands
+# k steps earlier instead cost twinkle 0.02-0.10: the feed-forward already covers the lag.)
+_FOREARM_LEAD_STEPS = 4
 _HOLD_W = 0.3
 _TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for
 _JUMP_M = 0.06  # a hand's onset this far (y, centroids) from the keys it holds is a leap
@@ -98,6 +105,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "forearm_effort": float(ctx.opt("retarget.forearm_effort", _FOREARM_EFFORT)),
         "transport_speed": float(ctx.opt("retarget.transport_speed", _TRANSPORT_SPEED)),
         "drop_mm": float(ctx.opt("retarget.drop_mm", _DROP_MM)),
+        "forearm_lead_steps": int(ctx.opt("retarget.forearm_lead_steps", _FOREARM_LEAD_STEPS)),
     }
 
 
@@ -151,12 +159,13 @@ class _Retargeter:
 
     def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str,
                 clear: np.ndarray | None = None, weights: np.ndarray | None = None,
-                plan_forearm_for: np.ndarray | None = None):
+                plan_forearm_for: np.ndarray | None = None, forearm_lead: int = 0):
         """IK of ``targets`` and its RoboPianist actions.
 
-        With ``plan_forearm_for`` (the led press schedule), the IK is solved twice: once free,
-        then with the forearms held on the path of :func:`plan_forearm` (their servos can follow
-        it), the fingers and wrist making up the difference.
+        With ``plan_forearm_for`` (the led press schedule), the IK is solved again with the
+        forearms held on the path of :func:`plan_forearm` (their servos can follow it) and/or,
+        with ``forearm_lead`` > 0, of :func:`preposition_forearm`, the fingers and wrist making
+        up the difference.
         """
         from pandora_data.robot.action import actuator_lags, lead_compensate, qpos_to_action
 
@@ -171,6 +180,12 @@ class _Retargeter:
             lags = (tau1[_FOREARM_ACTIONS].reshape(2, 2), tau2[_FOREARM_ACTIONS].reshape(2, 2))
             fixed = plan_forearm(res.qpos, plan_forearm_for, self._forearm_qpos, lags,
                                  schema.CONTROL_TIMESTEP_S, self.params["forearm_effort"])
+            res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
+        if plan_forearm_for is not None and forearm_lead > 0:
+            self.ik_frames += n
+            self.ik_iters += int(res.iterations.sum())
+            fixed = preposition_forearm(res.qpos, plan_forearm_for, self._forearm_qpos,
+                                        forearm_lead)
             res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
         self.ctx.progress(desc, n, n)
         self.ik_s += time.perf_counter() - t0
@@ -336,6 +351,36 @@ def plan_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray]
             lead = lags[0][h][j] * d1 + lags[1][h][j] * d2
             lhs = sparse.diags(w) + effort * (lead.T @ lead)
             out[:, a] = spsolve(lhs.tocsc(), w * q_ik[:, a])
+    return out
+
+
+def preposition_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray],
+                        lead: int) -> np.ndarray:
+    """Forearm path that heads for a hand's next press as soon as the hand is free.
+
+    While a hand presses nothing, its forearm is held where the IK put it ``lead`` steps later
+    (never past the hand's next press), so its lagging servos start the move as soon as the
+    previous note is released instead of when the hovering fingers' targets move.
+
+    Args:
+        q_ik: (T, nq) IK solution.
+        led: (T, 10) key each finger is commanded to press (-1 none).
+        tx_ty_qpos: per hand, the qpos addresses of forearm_tx and forearm_ty.
+        lead: steps of look-ahead.
+
+    Returns:
+        (T, nq) array, NaN except the forearm coordinates of the free steps.
+    """
+    t_len = len(q_ik)
+    out = np.full(q_ik.shape, np.nan)
+    for h, adr in enumerate(tx_ty_qpos):
+        free = (led[:, 5 * h:5 * h + 5] < 0).all(axis=1)
+        nxt = t_len - 1
+        for t in range(t_len - 1, -1, -1):
+            if not free[t]:
+                nxt = t
+                continue
+            out[t, adr] = q_ik[min(t + lead, nxt), adr]
     return out
 
 
@@ -646,7 +691,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         # constraint), so their human positions are a weak preference.
         weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
         act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
-                              weights=weights, plan_forearm_for=led)
+                              weights=weights, plan_forearm_for=led,
+                              forearm_lead=params["forearm_lead_steps"])
         expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, clear)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)

@@ -122,3 +122,21 @@ def test_plan_forearm_asks_less_of_the_servo_and_arrives():
 
     assert lead(x) < 0.75 * lead(q[:, 26])
     assert x[18] > 0.005  # it starts moving before the onset
+
+
+def test_preposition_forearm_heads_for_the_next_press():
+    from pandora_data.stages.retarget import preposition_forearm
+
+    t_len, nq = 8, 6
+    q_ik = np.arange(t_len * nq, dtype=float).reshape(t_len, nq)
+    led = np.full((t_len, 10), -1)
+    led[5:7, 1] = 40  # the right hand presses at steps 5-6; the left hand never does
+    adr = [np.array([0, 1]), np.array([2, 3])]
+    out = preposition_forearm(q_ik, led, adr, lead=3)
+    for t in range(5):  # free right hand: forearm from min(t + 3, 5)
+        assert np.array_equal(out[t, :2], q_ik[min(t + 3, 5), :2])
+    assert np.isnan(out[5:7, :2]).all()  # pressing steps keep the IK's own forearm
+    assert np.array_equal(out[7, :2], q_ik[7, :2])  # past the last press: the last step
+    for t in range(t_len):  # the left hand is free throughout
+        assert np.array_equal(out[t, 2:4], q_ik[min(t + 3, t_len - 1), 2:4])
+    assert np.isnan(out[:, 4:]).all()  # only forearm coordinates are set
