@@ -73,7 +73,8 @@ def _select(target: str, midi: str | None, songs: list[str] | None):
 
 
 def _run(stages: list[str], target: str, workdir: Path, midi: str | None, song: list[str] | None,
-         force: bool, jobs: int, executor: str, options: dict) -> list:
+         force: bool, jobs: int, executor: str, options: dict) -> tuple[list, list]:
+    """Runs ``stages`` for the selected songs; returns (songs, results), exits 1 if any failed."""
     from pandora_data import runner
 
     selected = _select(target, midi, song)
@@ -92,7 +93,7 @@ def _run(stages: list[str], target: str, workdir: Path, midi: str | None, song: 
     if failed:
         console.print(f"[red]{len(failed)} of {len(results)} songs failed[/red]")
         raise typer.Exit(1)
-    return results
+    return selected, results
 
 
 def _stage_command(stage: str) -> None:
@@ -157,8 +158,8 @@ def build(
 
         opts = _options(max_height, model, no_smooth, depth_backend, depth_weights, depth_stride,
                         ray_address, track_jobs)
-        results = _run(list(STAGE_ORDER), target, workdir, midi, song, force, jobs, executor, opts)
-        selected = _select(target, midi, song)
+        selected, results = _run(list(STAGE_ORDER), target, workdir, midi, song, force, jobs,
+                                 executor, opts)
         summary = shards.build_from_workdir(selected, workdir, out)
         for r in results:
             rep = r.reports.get("retarget", {})
