@@ -16,14 +16,21 @@ Two actions per step:
   ``retarget.hover_weight``. A finger waits above its key for a few steps before pressing it
   and lifts straight off after. Holds that would keep a hand from leaping to its next onset
   are released early (:func:`release_for_jumps`), and presses the IK cannot reach
-  (``retarget.drop_mm``) are dropped instead of spreading their error over the hand. The
-  feed-forward starts from RoboPianist's zero pose. While a hand presses nothing, its forearm
-  is held where the IK puts it ``retarget.forearm_lead_steps`` steps later
-  (:func:`preposition_forearm`), so the lagging slides start a leap as soon as the hand is free.
-  During the replay (:class:`_Expert`, RoboPianist ``replay``'s controller hook) each step adds an
-  integral term on the forearm slides (``retarget.forearm_ki``) and re-solves the IK of the step
-  when the physics showed a finger touching a key it must not play (lift it, or nudge a pressing
-  finger off its neighbour) or a key late going down (press deeper). Between the
+  (``retarget.drop_mm``) are handed to the other hand's thumb or rolled within the onset
+  tolerance (:func:`hand_over`), else dropped instead of spreading their error over the hand.
+  While a hand approaches a press, its hovering fingers already take the hand shape of that
+  onset (:func:`_shape_ahead`). The forearm slides are slow servos (~0.4 s to settle): their
+  commands are solved for against a model of the servo (:func:`servo_forearm`,
+  :mod:`pandora_data.robot.servo`), so a leap starts as soon as the hand is free, and the IK is
+  solved again with the forearms where those commands take them. The finger feed-forward starts
+  from RoboPianist's zero pose.
+  During the replay (:class:`_Expert`, RoboPianist ``replay``'s controller hook) each step
+  re-plans the forearm commands from the measured slide state (receding horizon), adds
+  ``retarget.joint_kp`` times the last step's tracking error to the other actuators' commands,
+  holds a finger above the keys while it is not yet over the key it must press
+  (``retarget.gate_mm``), and re-solves the IK of the step when the physics showed a finger
+  touching a key it must not play (lift it, or nudge a pressing finger off its neighbour) or a
+  key late going down (press deeper). Between the
   ``retarget.correction_passes`` passes, missed onsets are pressed deeper and earlier and the
   fingers that struck wrong keys (known from the contacts) are lifted there. The best pass by
   note-onset F1 is kept; replaying its ``action`` open loop reproduces its key states.
@@ -43,18 +50,19 @@ from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
 _DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
-_DEFAULT_PASSES = 2
+_DEFAULT_PASSES = 1  # nocturne: later passes scored lower than the first (0.54 -> 0.53, 0.52)
 _DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm meshes are ~15 cm wide: closer, they collide
 _DEFAULT_HOVER_WEIGHT = 0.2
-# Weight of the servo lead in the forearm path plan (see plan_forearm). Off by default: on
-# nocturne its effect (+-0.05 onset F1) was within the run-to-run spread of small changes.
-_FOREARM_EFFORT = 0.0
-# While a hand is free, its forearm heads for where the IK puts it this many steps later (see
-# preposition_forearm). Nocturne onset F1 at 0 correction passes: 0.350 (off), 0.353 (2),
-# 0.402 (3), 0.406 (4), 0.348 (6); twinkle 0.943 at 3 and 4. (Shifting all forearm commands
-# k steps earlier instead cost twinkle 0.02-0.10: the feed-forward already covers the lag.)
-_FOREARM_LEAD_STEPS = 4
-_HOLD_W = 0.3
+_ILC_GAIN = 0.7
+# A finger this far (y) from its key when it should come down waits above it. Nocturne onset F1:
+# 0.482 (8 mm), 0.496 (11), 0.466 (14); white keys are 23.5 mm wide.
+_GATE_MM = 11.0
+_GATE_LIFT_M = 0.03
+_JOINT_KP = 0.3  # nocturne onset F1 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0)
+_MPC_STEPS = 12  # forearm MPC horizon (0.6 s: longer than the servo's settling time)
+_MAX_TIP_OFF_M = 0.04
+_SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
+_SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
 _TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for
 _JUMP_M = 0.06  # a hand's onset this far (y, centroids) from the keys it holds is a leap
 _MIN_HOLD_STEPS = 2
@@ -63,10 +71,8 @@ _APPROACH_M = 0.02  # ... this far above the key top
 _LIFT_STEPS = 1
 _DROP_MM = 8.0  # a press whose IK error stays above this is dropped (see _drop_unreachable)
 _DROP_CHECK_STEPS = 2
-_FREE_W = 0.01  # IK weight of a hovering fingertip's target (pressing ones: 1)
+_HAND_OVER_REACH_M = 0.12  # thumb to the hand's furthest key when it takes the other's note
 _DEFAULT_LEAD_STEPS = 1
-_DEFAULT_FOREARM_KI = 0.3  # per step, share of the forearm's tracking error added to its command
-_MAX_INTEGRAL_M = 0.03
 _DEEPER_M = 0.004  # per pass, extra depth for a finger that missed its note
 _MAX_EXTRA_DEPTH_M = 0.008
 _MAX_LEAD = 2
@@ -99,13 +105,13 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "correction_passes": int(ctx.opt("retarget.correction_passes", _DEFAULT_PASSES)),
         "hand_scale": float(ctx.opt("retarget.hand_scale", 1.0)),
         "lead_steps": int(ctx.opt("retarget.lead_steps", _DEFAULT_LEAD_STEPS)),
-        "forearm_ki": float(ctx.opt("retarget.forearm_ki", _DEFAULT_FOREARM_KI)),
         "min_hand_gap_m": float(ctx.opt("retarget.min_hand_gap_m", _DEFAULT_MIN_HAND_GAP_M)),
         "hover_weight": float(ctx.opt("retarget.hover_weight", _DEFAULT_HOVER_WEIGHT)),
-        "forearm_effort": float(ctx.opt("retarget.forearm_effort", _FOREARM_EFFORT)),
         "transport_speed": float(ctx.opt("retarget.transport_speed", _TRANSPORT_SPEED)),
         "drop_mm": float(ctx.opt("retarget.drop_mm", _DROP_MM)),
-        "forearm_lead_steps": int(ctx.opt("retarget.forearm_lead_steps", _FOREARM_LEAD_STEPS)),
+        "gate_mm": float(ctx.opt("retarget.gate_mm", _GATE_MM)),
+        "forearm_mpc": bool(ctx.opt("retarget.forearm_mpc", True)),
+        "joint_kp": float(ctx.opt("retarget.joint_kp", _JOINT_KP)),
     }
 
 
@@ -151,6 +157,14 @@ class _Retargeter:
         s = self.ik.scene
         self._forearm_qpos = [np.array([s.tx_qpos[h], s.joint_qpos(s.joint_names[h][-1])])
                               for h in range(2)]
+        from pandora_data.robot.action import _action_map
+        from pandora_data.robot.servo import forearm_servos
+
+        self._servos = forearm_servos(s, schema.CONTROL_TIMESTEP_S)
+        _, lo, hi = _action_map(s)
+        self._arm_lo = lo[_FOREARM_ACTIONS].reshape(2, 2)
+        self._arm_hi = hi[_FOREARM_ACTIONS].reshape(2, 2)
+        self.arm_terms: np.ndarray | None = None
         self.ik_s = 0.0
         self.replay_s = 0.0
         self.ik_frames = 0
@@ -159,33 +173,26 @@ class _Retargeter:
 
     def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str,
                 clear: np.ndarray | None = None, weights: np.ndarray | None = None,
-                plan_forearm_for: np.ndarray | None = None, forearm_lead: int = 0):
+                plan_forearm_for: np.ndarray | None = None, guided: np.ndarray | None = None):
         """IK of ``targets`` and its RoboPianist actions.
 
-        With ``plan_forearm_for`` (the led press schedule), the IK is solved again with the
-        forearms held on the path of :func:`plan_forearm` (their servos can follow it) and/or,
-        with ``forearm_lead`` > 0, of :func:`preposition_forearm`, the fingers and wrist making
-        up the difference.
+        With ``plan_forearm_for`` (the led press schedule), the forearm commands are planned
+        against the servos (:func:`servo_forearm`) and the IK is solved again with the forearms
+        held where those commands will take them, the fingers and wrist making up the difference.
         """
-        from pandora_data.robot.action import actuator_lags, lead_compensate, qpos_to_action
+        from pandora_data.robot.action import lead_compensate, qpos_to_action
 
         n = len(targets)
         self.ctx.progress(desc, n, 0)
         t0 = time.perf_counter()
         res = self.ik.solve_trajectory(targets, clear=clear, weights=weights)
-        if plan_forearm_for is not None and self.params["forearm_effort"] > 0:
+        arm_u = None
+        if plan_forearm_for is not None:
             self.ik_frames += n
             self.ik_iters += int(res.iterations.sum())
-            tau1, tau2 = actuator_lags(self.ik.scene)
-            lags = (tau1[_FOREARM_ACTIONS].reshape(2, 2), tau2[_FOREARM_ACTIONS].reshape(2, 2))
-            fixed = plan_forearm(res.qpos, plan_forearm_for, self._forearm_qpos, lags,
-                                 schema.CONTROL_TIMESTEP_S, self.params["forearm_effort"])
-            res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
-        if plan_forearm_for is not None and forearm_lead > 0:
-            self.ik_frames += n
-            self.ik_iters += int(res.iterations.sum())
-            fixed = preposition_forearm(res.qpos, plan_forearm_for, self._forearm_qpos,
-                                        forearm_lead)
+            fixed, arm_u, self.arm_terms = servo_forearm(
+                res.qpos, plan_forearm_for, guided, self._forearm_qpos, self._servos,
+                self._arm_lo, self._arm_hi)
             res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
         self.ctx.progress(desc, n, n)
         self.ik_s += time.perf_counter() - t0
@@ -196,6 +203,8 @@ class _Retargeter:
         start = qpos_to_action(np.zeros(self.ik.scene.model.nq), sustain[:1])[None]
         act = np.concatenate([start, qpos_to_action(res.qpos, sustain)])
         act = lead_compensate(act, schema.CONTROL_TIMESTEP_S)[1:]
+        if arm_u is not None:
+            act[:, _FOREARM_ACTIONS] = arm_u
         return act, res
 
     def replay(self, actions: np.ndarray, controller=None):
@@ -251,8 +260,32 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
         k = prev[t, f]
         targets[t, f] = g.press_point(int(k))
         targets[t, f, 2] = g.top_z[k] + _RELEASE_M
+    _shape_ahead(targets, led, base)
     guided = _approach_and_lift(targets, led, g)
     return targets, led, guided
+
+
+def _shape_ahead(targets: np.ndarray, led: np.ndarray, base: int) -> None:
+    """Hovering fingers take on the hand's shape of the coming onset while it is approached.
+
+    The press schedule is led (``base`` steps) and its key is approached ``_APPROACH_STEPS``
+    earlier still, but the human's (or planner's) other fingers only get to the new hand position
+    at the onset itself: meanwhile the IK would have to stretch the pressing finger away from
+    its fingers' targets and leave the hand between the two positions. From the approach on,
+    the hand's hovering fingers aim (in the key plane) where they will be at the onset. Edits
+    ``targets`` in place.
+    """
+    n = len(led)
+    src = targets.copy()
+    prev = np.full_like(led, -1)
+    prev[1:] = led[:-1]
+    for t, f in np.argwhere((led >= 0) & (led != prev)):
+        at = min(t + base, n - 1)
+        hand = range(5 * (f // 5), 5 * (f // 5) + 5)
+        for s in range(max(t - _APPROACH_STEPS, 0), at):
+            for o in hand:
+                if o != f and led[s, o] < 0 and led[at, o] < 0 and not np.isnan(src[at, o, 0]):
+                    targets[s, o, :2] = src[at, o, :2]
 
 
 def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
@@ -294,94 +327,57 @@ def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
     return guided
 
 
-def plan_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray],
-                 lags: tuple[np.ndarray, np.ndarray], dt: float,
-                 effort: float = _FOREARM_EFFORT) -> np.ndarray:
-    """Forearm paths the servos can follow, anticipating the hand's jumps.
+def servo_forearm(q_ik: np.ndarray, led: np.ndarray, guided: np.ndarray | None,
+                  tx_ty_qpos: list[np.ndarray], servos, lo: np.ndarray, hi: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Forearm commands planned against the servos' dynamics (:mod:`pandora_data.robot.servo`).
 
-    The forearm slides' position servos lag by ~0.2 s (``actuator_lags``), so a forearm path
-    with a jump (a left hand leaping an octave between a bass note and a chord) is not followed
-    however the command leads it. Per forearm slide this solves the banded least squares
-
-        min sum_t w_t (x_t - x_ik_t)^2 + effort * sum_t (tau1 x'_t + tau2 x''_t)^2,
-
-    the second term being the feed-forward lead (command minus position) the path asks of the
-    servo. (Penalising velocity and acceleration separately, i.e. plain smoothing, measured
-    worse on nocturne: it rounds off the arrival at the onset.) Weights: 1 in the steps around
-    each press onset of the hand, ``_HOLD_W`` while it holds keys, ``_FREE_W`` while it only
-    hovers, so the hand moves during its free time and arrives early. Optional (see
-    ``retarget.forearm_effort``).
+    Where a hand presses, holds or approaches a key (``guided`` steps), its forearm must be where
+    the IK put it and at rest; while the hand is free, it should already be heading for its next
+    press, weakly. The commands are solved for directly, so a leap starts as soon as the hand is
+    free, with whatever overshoot in the command the ctrlrange allows.
 
     Args:
         q_ik: (T, nq) IK solution.
         led: (T, 10) key each finger is commanded to press (-1 none).
+        guided: (T, 10) bool, approach/lift steps of :func:`_approach_and_lift` (or None).
         tx_ty_qpos: per hand, the qpos addresses of forearm_tx and forearm_ty.
-        lags: (tau1, tau2) of those slides, same layout as ``tx_ty_qpos`` (s, s^2).
-        dt: control timestep (s).
+        servos: per hand, the (tx, ty) :class:`~pandora_data.robot.servo.ServoModel`.
+        lo, hi: (2, 2) ctrlranges of those actuators.
 
     Returns:
-        (T, nq) array, NaN except the planned forearm coordinates.
+        ((T, nq) NaN except the predicted forearm positions, to hold in the IK;
+         (T, 4) commands in RoboPianist's forearm action order (right tx, ty, left tx, ty)).
     """
-    from scipy import sparse
-    from scipy.sparse.linalg import spsolve
+    from pandora_data.robot.servo import plan_commands
 
-    t = len(q_ik)
-    out = np.full(q_ik.shape, np.nan)
-    if t < 3:
-        return out
-    d1 = sparse.diags([-0.5, 0.5], [-1, 1], shape=(t, t)).tolil()
-    d1[0, :2] = [-1.0, 1.0]
-    d1[t - 1, t - 2:] = [-1.0, 1.0]
-    d2 = sparse.diags([1.0, -2.0, 1.0], [-1, 0, 1], shape=(t, t)).tolil()
-    d2[0, :3] = [0.0, 0.0, 0.0]
-    d2[t - 1, t - 3:] = [0.0, 0.0, 0.0]
-    d1, d2 = d1.tocsr() / dt, d2.tocsr() / dt ** 2
-    prev = np.full_like(led, -1)
-    prev[1:] = led[:-1]
-    onset = (led >= 0) & (led != prev)
-    for h, adr in enumerate(tx_ty_qpos):
-        fingers = slice(5 * h, 5 * h + 5)
-        w = np.where((led[:, fingers] >= 0).any(axis=1), _HOLD_W, _FREE_W)
-        on = onset[:, fingers].any(axis=1)
-        near = on.copy()
-        near[1:] |= on[:-1]
-        near[:-1] |= on[1:]
-        w[near] = 1.0
-        for j, a in enumerate(adr):
-            lead = lags[0][h][j] * d1 + lags[1][h][j] * d2
-            lhs = sparse.diags(w) + effort * (lead.T @ lead)
-            out[:, a] = spsolve(lhs.tocsc(), w * q_ik[:, a])
-    return out
-
-
-def preposition_forearm(q_ik: np.ndarray, led: np.ndarray, tx_ty_qpos: list[np.ndarray],
-                        lead: int) -> np.ndarray:
-    """Forearm path that heads for a hand's next press as soon as the hand is free.
-
-    While a hand presses nothing, its forearm is held where the IK put it ``lead`` steps later
-    (never past the hand's next press), so its lagging servos start the move as soon as the
-    previous note is released instead of when the hovering fingers' targets move.
-
-    Args:
-        q_ik: (T, nq) IK solution.
-        led: (T, 10) key each finger is commanded to press (-1 none).
-        tx_ty_qpos: per hand, the qpos addresses of forearm_tx and forearm_ty.
-        lead: steps of look-ahead.
-
-    Returns:
-        (T, nq) array, NaN except the forearm coordinates of the free steps.
-    """
     t_len = len(q_ik)
-    out = np.full(q_ik.shape, np.nan)
+    fixed = np.full(q_ik.shape, np.nan)
+    cmds = np.zeros((t_len, 4))
+    terms = np.zeros((3, t_len, 4))  # target, weight, velocity weight per forearm action
     for h, adr in enumerate(tx_ty_qpos):
-        free = (led[:, 5 * h:5 * h + 5] < 0).all(axis=1)
-        nxt = t_len - 1
-        for t in range(t_len - 1, -1, -1):
-            if not free[t]:
-                nxt = t
-                continue
-            out[t, adr] = q_ik[min(t + lead, nxt), adr]
-    return out
+        f = slice(5 * h, 5 * h + 5)
+        pressing = (led[:, f] >= 0).any(axis=1)
+        busy = pressing.copy()
+        if guided is not None:
+            busy |= guided[:, f].any(axis=1)
+        w = np.where(busy, 1.0, _SERVO_FREE_W)
+        wv = np.where(pressing, _SERVO_VEL_W, 0.0)
+        for j, a in enumerate(adr):
+            tgt = q_ik[:, a].copy()
+            nxt = tgt[-1]
+            # Free and approach steps: where the hand's next press wants it (the IK of a
+            # hovering hand compromises between its fingers' targets and stays behind).
+            for t in range(t_len - 1, -1, -1):
+                if pressing[t]:
+                    nxt = tgt[t]
+                else:
+                    tgt[t] = nxt
+            u, x = plan_commands(servos[h][j], tgt, w, wv, float(lo[h, j]), float(hi[h, j]))
+            fixed[:, a] = x
+            cmds[:, 2 * h + j] = u
+            terms[:, :, 2 * h + j] = tgt, w, wv
+    return fixed, cmds, terms
 
 
 def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONTROL_TIMESTEP_S
@@ -461,7 +457,7 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params) -> tuple[np.nd
     rt.ik_iters += int(res.iterations.sum())
     base = params["lead_steps"]
     out = kof.copy()
-    dropped = 0
+    dropped = []
     prev = np.full_like(kof, -1)
     prev[1:] = kof[:-1]
     for t, f in np.argwhere((kof >= 0) & (kof != prev)):
@@ -473,8 +469,76 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params) -> tuple[np.nd
         err = res.error[s0:min(s0 + _DROP_CHECK_STEPS, len(kof)), f]
         if np.nanmin(err) > limit:
             out[t:end, f] = -1
-            dropped += 1
+            dropped.append((int(t), int(end), int(f), int(k)))
     return out, dropped
+
+
+def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: int,
+              roll: bool = True) -> tuple[np.ndarray, int, int]:
+    """Gives presses one hand cannot reach to the other hand's thumb, where it is free.
+
+    A left hand stretched over a wide chord cannot reach its top note with the thumb (the
+    Shadow thumb reaches less far than a pianist's), but the right hand's thumb often can: it is
+    free and the right hand plays above that note. The press goes to that thumb when the thumb
+    presses nothing from ``pad`` steps before the press to its end and the other hand's keys in
+    that time all lie on its own side of the note, within ``_HAND_OVER_REACH_M``.
+
+    Args:
+        kof: (T, 10) key per finger and step (-1 none), without the unreachable presses.
+        presses: (start, end, finger, key) of the unreachable presses.
+        pad: steps before a press the finger must be free (approach and lead).
+
+    Presses neither thumb can take are rolled (:func:`_roll`) where ``roll`` is set.
+
+    Returns:
+        (the new schedule, presses handed over, chords rolled).
+    """
+    from pandora_data.piano import geometry
+
+    y = geometry().center[:, 1]
+    out = kof.copy()
+    moved = rolled = 0
+    for t, end, f, k in presses:
+        other = 1 - f // 5
+        thumb = 5 * other
+        lo, hi = max(t - pad, 0), min(end + 1, len(out))
+        if (out[lo:hi, thumb] >= 0).any():
+            continue
+        keys = out[lo:hi, 5 * other:5 * other + 5]
+        ys = y[keys[keys >= 0]]
+        # The right hand (other == 0) plays above the note, the left hand below it.
+        side = ys - y[k] if other == 0 else y[k] - ys
+        if len(ys) and (side.min() <= 0 or side.max() > _HAND_OVER_REACH_M):
+            if roll:
+                rolled += _roll(out, t, end, f, k)
+            continue
+        out[t:end, thumb] = k
+        moved += 1
+    return out, moved, rolled
+
+
+def _roll(kof: np.ndarray, t: int, end: int, f: int, k: int) -> int:
+    """Plays a chord too wide for the hand as a quick arpeggio inside the onset tolerance.
+
+    The hand's other notes of the chord sound one step (``_ONSET_TOLERANCE_STEPS``) after
+    their press starts and are released right after, and the unreachable note starts one step
+    late, once the hand is free to shift toward it: both land within the tolerance of the
+    onset. Edits ``kof`` in place; returns 1 if the chord was rolled.
+    """
+    if end - t < 2:
+        return 0
+    hand = range(5 * (f // 5), 5 * (f // 5) + 5)
+    chord = [o for o in hand if o != f and kof[t, o] >= 0 and (t == 0 or kof[t - 1, o] != kof[t, o])]
+    if not chord:
+        return 0
+    for o in chord:
+        key = kof[t, o]
+        stop = t + 1
+        while stop < len(kof) and kof[stop, o] == key:
+            stop += 1
+        kof[t + _ONSET_TOLERANCE_STEPS:stop, o] = -1
+    kof[t + _ONSET_TOLERANCE_STEPS:end, f] = k
+    return 1
 
 
 def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
@@ -524,15 +588,19 @@ _FINGER_OF_LINK = {"th": 0, "ff": 1, "mf": 2, "rf": 3, "lf": 4}
 class _Expert:
     """Closed-loop corrector around the planned expert action (RoboPianist ``replay`` hook).
 
-    Before step k it adds (a) an integral term on the forearm slides, whose position servos
-    (kp 300 N/m, critically damped) settle short of their target under the drag of fingers on
-    keys, and (b) an IK re-solve of step k's targets when the last step showed trouble: a finger
-    touching a key it must not play is lifted (or, when it presses a neighbour, pushed toward its
-    own key), a finger whose key is late going down is pressed deeper. After each step it records
-    those events so the next pass can act on them earlier.
+    Before step k it (a) re-plans the forearm commands from the measured slide positions and
+    velocities (:func:`pandora_data.robot.servo.mpc_command`; fingers dragging on keys and the
+    wrist's reaction push the slides off the open-loop plan), (b) adds ``joint_kp`` times the
+    last step's tracking error to the other actuators (a stiffer servo: the abduction servos are
+    weak, and a finger brushing a key is deflected by it), and (c) re-solves the IK of step k's
+    targets when the last step showed trouble: a finger touching a key it must not play is
+    lifted (or, when it presses a neighbour, pushed toward its own key), a finger about to press
+    while not over its key (predicted from its velocity) waits above the keys, a finger whose key
+    is late going down is pressed deeper. After each step it records those events so the next
+    pass can act on them earlier.
     """
 
-    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, clear=None):
+    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, clear=None, arm=None):
         from pandora_data.robot.action import _action_map
 
         self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
@@ -540,20 +608,36 @@ class _Expert:
         self.q_plan = q_plan
         self.mat, self.lo, self.hi = _action_map(ik.scene)
         self.cmap = cmap
-        self.ki = params["forearm_ki"]
         n = len(targets)
-        self.integral = np.zeros(len(_FOREARM_ACTIONS))
-        self.want_arm = (q_plan @ self.mat.T)[:, _FOREARM_ACTIONS]
+        self.want = q_plan @ self.mat.T
+        self.joint_kp = params["joint_kp"]
+        self.joint_corr = np.zeros(schema.ACTION_DIM - 1)
         self.lift_next = np.zeros(schema.NUM_FINGERS)
         self.deep_next = np.zeros(schema.NUM_FINGERS)
         self.shift_next = np.zeros(schema.NUM_FINGERS)
         self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
         self.resolves = 0
+        self.gated = 0
+        # Forearm MPC: (terms, servos, lo, hi) from servo_forearm, or None (open-loop plan).
+        self.arm_terms, self.servos, self.arm_lo, self.arm_hi = arm if arm else (None,) * 4
+        self.arm_state = np.zeros((2, 4)) if arm else None  # RoboPianist resets to q = 0, at rest
+        self.gate_m = params["gate_mm"] * 1e-3
+        self.prev_tips: np.ndarray | None = None
 
     def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
         del env  # everything needed was observed after the previous step
         a = np.array(a, dtype=np.float64)
-        a[_FOREARM_ACTIONS] += self.integral
+        a[:schema.ACTION_DIM - 1] += self.joint_corr
+        if self.arm_terms is not None and self.arm_state is not None:
+            from pandora_data.robot.servo import mpc_command
+
+            end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
+            for i in range(4):
+                h, j = divmod(i, 2)
+                a[_FOREARM_ACTIONS[i]] = mpc_command(
+                    self.servos[h][j], self.arm_terms[0, k:end, i], self.arm_terms[1, k:end, i],
+                    self.arm_terms[2, k:end, i], float(self.arm_lo[h, j]),
+                    float(self.arm_hi[h, j]), *self.arm_state[:, i])
         if self.lift_next.any() or self.deep_next.any() or self.shift_next.any():
             tg = self.targets[k].copy()
             tg[:, 2] += self.lift_next - self.deep_next
@@ -571,8 +655,16 @@ class _Expert:
         task, physics = env.task, env.physics
         lengths = np.concatenate([physics.bind(task.right_hand.actuators).length,
                                   physics.bind(task.left_hand.actuators).length])
-        err = self.want_arm[k] - lengths[_FOREARM_ACTIONS]
-        self.integral = np.clip(self.integral + self.ki * err, -_MAX_INTEGRAL_M, _MAX_INTEGRAL_M)
+        if self.arm_terms is not None:
+            vel = np.concatenate([physics.bind(task.right_hand.actuators).velocity,
+                                  physics.bind(task.left_hand.actuators).velocity])
+            self.arm_state = np.stack([lengths[_FOREARM_ACTIONS], vel[_FOREARM_ACTIONS]])
+        if self.joint_kp > 0:
+            # Stiffer finger and wrist servos: the next command adds the tracking error of this
+            # step (fingers brushing keys and each other, the weak abduction servos).
+            corr = self.joint_kp * (self.want[k] - lengths)
+            corr[_FOREARM_ACTIONS] = 0.0
+            self.joint_corr = corr
         n = len(self.goal)
         nxt = min(k + 1, n - 1)
         allowed = self.goal[k] | self.goal[nxt]
@@ -593,9 +685,21 @@ class _Expert:
                 lift[f] = _ONLINE_LIFT_M
         deep = np.zeros(schema.NUM_FINGERS)
         active = task.piano.activation
+        tips = np.concatenate([physics.bind(task.right_hand.fingertip_sites).xpos,
+                               physics.bind(task.left_hand.fingertip_sites).xpos])
+        ahead = tips[:, 1] + (tips[:, 1] - self.prev_tips[:, 1]) if self.prev_tips is not None \
+            else tips[:, 1]
+        self.prev_tips = tips.copy()
         for f in range(schema.NUM_FINGERS):
             key = self.led[nxt, f]
-            if key >= 0 and self.goal[min(k, n - 1), key] and not active[key]:
+            if key < 0 or active[key]:
+                continue
+            # Not over its key yet (the hand is still on its way): wait above the keys rather
+            # than come down on a neighbour.
+            if self.gate_m > 0 and abs(ahead[f] - g.center[key, 1]) > self.gate_m:
+                lift[f] = _GATE_LIFT_M
+                self.gated += 1
+            elif self.goal[min(k, n - 1), key]:
                 deep[f] = _ONLINE_DEEPER_M
         self.lift_next, self.shift_next, self.deep_next = lift, shift, deep
 
@@ -673,7 +777,16 @@ def run(ctx: StageContext) -> dict[str, Any]:
     nominal_rep = rt.replay(nominal)
 
     depth = np.full(kof.shape, params["press_depth_m"])
-    kof, dropped = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
+    kof, unreachable = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
+    handed_over = rolled = 0
+    dropped = len(unreachable)
+    if unreachable:
+        kof, handed_over, rolled = hand_over(kof, unreachable,
+                                             params["lead_steps"] + _APPROACH_STEPS)
+        dropped -= handed_over + rolled
+        if handed_over or rolled:  # check the new presses (and the rest) once more
+            kof, again = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
+            dropped += len(again)
     lift = np.zeros(kof.shape)
     shift = np.zeros(kof.shape)
     lead = np.zeros(kof.shape, dtype=np.int64)
@@ -682,8 +795,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     history = []
     for p in range(params["correction_passes"] + 1):
         targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead,
-                                               shift,
-                                       params)
+                                               shift, params)
         # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
         # neglected fingers then hit neighbouring keys).
         clear = led < 0
@@ -691,15 +803,16 @@ def run(ctx: StageContext) -> dict[str, Any]:
         # constraint), so their human positions are a weak preference.
         weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
         act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
-                              weights=weights, plan_forearm_for=led,
-                              forearm_lead=params["forearm_lead_steps"])
-        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, clear)
+                              weights=weights, plan_forearm_for=led, guided=guided)
+        arm = (rt.arm_terms, rt._servos, rt._arm_lo, rt._arm_hi) \
+            if params["forearm_mpc"] and rt.arm_terms is not None else None
+        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, clear, arm)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0
         missed, wrong = _learn(depth, lift, lead, shift, kof, rep, goal, expert.touch_log)
         history.append({**_prf4(rep.metrics), "missed": missed, "wrong": wrong,
-                        "online_resolves": expert.resolves})
+                        "online_resolves": expert.resolves, "gated": expert.gated})
         ctx.log(f"retarget pass {p}: onset F1 {rep.metrics['onset_f1']:.3f}, "
                 f"F1 {rep.metrics['f1']:.3f}, missed {missed}, wrong {wrong}")
         if best is None or rep.metrics["onset_f1"] > best[2].metrics["onset_f1"]:
@@ -748,6 +861,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "max_hand_span_m": _max_spans(kof),
         "ik_iterations_per_frame": round(rt.ik_iters / max(frames, 1), 3),
         "presses_dropped": dropped,
+        "presses_handed_over": handed_over,
+        "chords_rolled": rolled,
         "correction_passes": len(history) - 1,
         "best_pass": best_pass,
         "passes": history,

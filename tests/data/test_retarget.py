@@ -98,45 +98,66 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
     assert (release_for_jumps(near_led, 0.6) == near_led).all()
 
 
-def test_plan_forearm_asks_less_of_the_servo_and_arrives():
-    """A step in the IK forearm path becomes one the servo can follow with a smaller lead."""
-    from pandora_data.robot.action import actuator_lags
-    from pandora_data.stages.retarget import _FOREARM_ACTIONS, plan_forearm
+def test_servo_forearm_moves_during_free_time_and_arrives():
+    """A 15 cm leap of the left forearm between two presses: commanded early, there on time."""
+    from pandora_data.robot.scene import hands_scene
+    from pandora_data.robot.servo import forearm_servos
+    from pandora_data.stages.retarget import servo_forearm
 
-    t, nq = 40, 52
-    q = np.zeros((t, nq))
-    q[20:, 26] = 0.15  # left forearm_tx jumps 15 cm at step 20, where a press starts
-    led = np.full((t, 10), -1)
-    led[20:26, 6] = 30
-    tau1, tau2 = actuator_lags()
-    lags = (tau1[_FOREARM_ACTIONS].reshape(2, 2), tau2[_FOREARM_ACTIONS].reshape(2, 2))
-    plan = plan_forearm(q, led, [np.array([0, 1]), np.array([26, 27])], lags, 0.05,
-                        effort=1e-2)
-    x = plan[:, 26]
-    assert np.isnan(plan[:, 2]).all()  # only forearm coordinates are planned
-    assert abs(x[21] - 0.15) < 0.01  # there a step after the onset
-
-    def lead(path):
-        v = np.gradient(path, 0.05)
-        return np.abs(lags[0][1, 0] * v + lags[1][1, 0] * np.gradient(v, 0.05)).max()
-
-    assert lead(x) < 0.75 * lead(q[:, 26])
-    assert x[18] > 0.005  # it starts moving before the onset
-
-
-def test_preposition_forearm_heads_for_the_next_press():
-    from pandora_data.stages.retarget import preposition_forearm
-
-    t_len, nq = 8, 6
-    q_ik = np.arange(t_len * nq, dtype=float).reshape(t_len, nq)
+    t_len, nq = 40, 52
+    q = np.zeros((t_len, nq))
+    q[20:, 26] = 0.15  # left forearm_tx: the IK jumps 15 cm at step 20, where a press starts
     led = np.full((t_len, 10), -1)
-    led[5:7, 1] = 40  # the right hand presses at steps 5-6; the left hand never does
-    adr = [np.array([0, 1]), np.array([2, 3])]
-    out = preposition_forearm(q_ik, led, adr, lead=3)
-    for t in range(5):  # free right hand: forearm from min(t + 3, 5)
-        assert np.array_equal(out[t, :2], q_ik[min(t + 3, 5), :2])
-    assert np.isnan(out[5:7, :2]).all()  # pressing steps keep the IK's own forearm
-    assert np.array_equal(out[7, :2], q_ik[7, :2])  # past the last press: the last step
-    for t in range(t_len):  # the left hand is free throughout
-        assert np.array_equal(out[t, 2:4], q_ik[min(t + 3, t_len - 1), 2:4])
-    assert np.isnan(out[:, 4:]).all()  # only forearm coordinates are set
+    led[5:12, 6] = 40
+    led[20:26, 6] = 30
+    adr = [np.array([0, 1]), np.array([26, 27])]
+    lo = np.array([[-0.76, 0.0], [-0.46, 0.0]])
+    hi = np.array([[0.46, 0.06], [0.76, 0.06]])
+    fixed, cmds, terms = servo_forearm(q, led, None, adr, forearm_servos(hands_scene(), 0.05),
+                                       lo, hi)
+    x = fixed[:, 26]
+    assert np.isnan(fixed[:, 2]).all() and not np.isnan(fixed[:, [0, 1, 26, 27]]).any()
+    assert abs(x[20] - 0.15) < 0.005 and np.abs(x[5:12]).max() < 0.005  # on target while pressing
+    assert x[13] > 0.01 and x[17] > 0.1  # under way as soon as the hand is free
+    assert cmds[15:20, 2].max() > 0.15  # the command overshoots to make the servo hurry
+    assert (cmds[:, 2] <= hi[1, 0]).all() and (cmds[:, 2] >= lo[1, 0]).all()
+    assert (terms[0, 12:20, 2] == 0.15).all()  # free steps aim at the next press
+    assert terms[1, 15, 2] < terms[1, 22, 2]  # ... weakly
+
+
+def test_hand_over_gives_the_thumb_a_note_and_rolls_a_chord_it_cannot():
+    from pandora_data.piano import geometry
+    from pandora_data.stages.retarget import hand_over
+
+    g = geometry()
+    t_len = 20
+    kof = np.full((t_len, 10), -1)
+    kof[5:12, 9] = 20  # the left pinky holds a bass key; its thumb could not reach key 32
+    kof[5:12, 7] = 24
+    kof[5:12, 1] = 36  # the right hand plays just above
+    out, handed, rolled = hand_over(kof, [(5, 12, 5, 32)], pad=3)
+    assert (handed, rolled) == (1, 0) and (out[5:12, 0] == 32).all()
+    assert g.center[36, 1] - g.center[32, 1] < 0.12
+    # The right hand far above: the left hand rolls the chord inside the onset tolerance.
+    far = kof.copy()
+    far[5:12, 1] = 70
+    out, handed, rolled = hand_over(far, [(5, 12, 5, 32)], pad=3)
+    assert (handed, rolled) == (0, 1)
+    assert (out[5, [7, 9]] == [24, 20]).all() and (out[6:12, [7, 9]] == -1).all()
+    assert out[5, 5] == -1 and (out[6:12, 5] == 32).all()
+
+
+def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
+    from pandora_data.stages.retarget import _APPROACH_STEPS, _shape_ahead
+
+    t_len = 12
+    targets = np.zeros((t_len, 10, 3))
+    targets[:, 5:, 1] = -0.05
+    targets[8:, 5:, 1] = -0.30  # the human's left hand gets to the new position at step 8
+    led = np.full((t_len, 10), -1)
+    led[7:10, 9] = 18  # pinky press, led one step before that onset
+    _shape_ahead(targets, led, base=1)
+    lo = 7 - _APPROACH_STEPS
+    assert np.allclose(targets[lo:8, 5:9, 1], -0.30)  # the other fingers go along
+    assert np.allclose(targets[:lo, 5:9, 1], -0.05)
+    assert np.allclose(targets[:, :5, 1], 0.0)  # the right hand is untouched

@@ -1,0 +1,198 @@
+"""Command planning for the forearm slides' position servos (RoboPianist's forearm_tx/ty).
+
+A forearm slide is a position actuator of gain ``kp`` on a critically damped joint carrying the
+whole hand: ``tau2 x'' + tau1 x' + x = u`` with ``tau1`` ~0.22 s and ``tau2`` ~0.011 s^2
+(:func:`pandora_data.robot.action.actuator_lags`). It settles in ~0.4 s, so a left hand leaping an
+octave between a bass note and a chord 0.25 s later cannot follow a command that is merely the
+path it should take, nor that path plus a feed-forward lead (the lead of a jump is far outside
+the ctrlrange and gets clipped). Instead :func:`plan_commands` solves for the command sequence
+itself: with the command held over each control step (zero-order hold, as RoboPianist applies
+an action), the position at the end of every step is linear in the commands, so
+
+    min_u  sum_t w_t (x_t - x*_t)^2 + wv_t (dt v_t)^2 + reg (u_t - x*_t)^2 + smooth (u_t - u_t-1)^2
+    s.t.   lo <= u_t <= hi
+
+is a box-bounded linear least-squares problem. Heavy position weights where the hand plays, a
+light one where it is free, and a velocity weight where it plays (a hand sliding through its
+onset strikes neighbouring keys) let the optimiser start a leap as soon as the hand is free and
+brake it on arrival, using the whole ctrlrange as a lever. The impulse response decays within
+``_HORIZON_S``, so the problem is banded and its cost grows linearly with the song.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_HORIZON_S = 2.0  # impulse response kept this long: a critically damped servo of 0.1 s is ~1e-8 by then
+_REG = 1e-4  # weight of (u - x*)^2: keeps free-time commands from wandering
+_SMOOTH = 1e-4  # weight of (u_t - u_{t-1})^2
+
+
+@dataclass(frozen=True)
+class ServoModel:
+    """``tau2 x'' + tau1 x' + x = u``, with u held over each control step.
+
+    Attributes:
+        tau1: first-order lag (s).
+        tau2: second-order lag (s^2).
+        dt: control step (s).
+    """
+
+    tau1: float
+    tau2: float
+    dt: float
+
+    def discrete(self) -> tuple[np.ndarray, np.ndarray]:
+        """Exact zero-order-hold discretisation: ``s_{k+1} = A s_k + B u_k``, ``s = (x, v)``."""
+        from scipy.linalg import expm
+
+        a = np.array([[0.0, 1.0], [-1.0 / self.tau2, -self.tau1 / self.tau2]])
+        b = np.array([0.0, 1.0 / self.tau2])
+        m = np.zeros((3, 3))
+        m[:2, :2] = a
+        m[:2, 2] = b
+        e = expm(m * self.dt)
+        return e[:2, :2], e[:2, 2]
+
+    def simulate(self, u: np.ndarray, x0: float = 0.0, v0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities at the end of each step under commands ``u`` (T,)."""
+        a, b = self.discrete()
+        s = np.array([x0, v0], dtype=np.float64)
+        xs = np.empty(len(u))
+        vs = np.empty(len(u))
+        for k, uk in enumerate(u):
+            s = a @ s + b * uk
+            xs[k], vs[k] = s
+        return xs, vs
+
+
+def _response(model: ServoModel, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Impulse responses of x and v to one step's command (n,), and to the initial state (n, 2)."""
+    a, b = model.discrete()
+    gx, gv = np.empty(n), np.empty(n)
+    fx, fv = np.empty((n, 2)), np.empty((n, 2))
+    s = b.copy()
+    p = a.copy()
+    for k in range(n):
+        gx[k], gv[k] = s
+        fx[k], fv[k] = p[0], p[1]
+        s = a @ s
+        p = a @ p
+    return gx, gv, fx, fv
+
+
+def plan_commands(model: ServoModel, target: np.ndarray, weight: np.ndarray,
+                  vel_weight: np.ndarray, lo: float, hi: float, x0: float = 0.0,
+                  v0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Commands for one slide that best track ``target`` where ``weight`` says it matters.
+
+    Args:
+        model: the slide's servo.
+        target: (T,) wanted position at the end of each step (m).
+        weight: (T,) weight of the position error of each step.
+        vel_weight: (T,) weight of ``(dt * velocity)^2`` of each step.
+        lo, hi: the actuator's ctrlrange (m).
+        x0, v0: state before the first step (m, m/s).
+
+    Returns:
+        (commands (T,), positions the model predicts at the end of each step (T,)).
+    """
+    from scipy import sparse
+    from scipy.optimize import lsq_linear
+
+    t_len = len(target)
+    if t_len == 0:
+        return np.zeros(0), np.zeros(0)
+    band = min(t_len, max(2, int(np.ceil(_HORIZON_S / model.dt))))
+    gx, gv, fx, fv = _response(model, band)
+    free_x = fx[:, 0] * x0 + fx[:, 1] * v0
+    free_v = fv[:, 0] * x0 + fv[:, 1] * v0
+    pad = np.zeros(max(t_len - band, 0))
+    free_x = np.concatenate([free_x, pad])[:t_len]
+    free_v = np.concatenate([free_v, pad])[:t_len]
+    # x_t = free_x_t + sum_{j<=t} gx[t-j] u_j: a lower-banded Toeplitz matrix.
+    gx_mat = sparse.diags([np.full(t_len - d, gx[d]) for d in range(band)],
+                          [-d for d in range(band)], shape=(t_len, t_len), format="csr")
+    gv_mat = sparse.diags([np.full(t_len - d, gv[d]) for d in range(band)],
+                          [-d for d in range(band)], shape=(t_len, t_len), format="csr")
+    sw = np.sqrt(np.asarray(weight, dtype=np.float64))
+    swv = np.sqrt(np.asarray(vel_weight, dtype=np.float64)) * model.dt
+    eye = sparse.identity(t_len, format="csr")
+    diff = sparse.diags([np.ones(t_len - 1), -np.ones(t_len - 1)], [0, 1],
+                        shape=(t_len - 1, t_len), format="csr") if t_len > 1 else \
+        sparse.csr_matrix((0, t_len))
+    rows = sparse.vstack([sparse.diags(sw) @ gx_mat, sparse.diags(swv) @ gv_mat,
+                          np.sqrt(_REG) * eye, np.sqrt(_SMOOTH) * diff], format="csr")
+    tgt = np.asarray(target, dtype=np.float64)
+    rhs = np.concatenate([sw * (tgt - free_x), -swv * free_v, np.sqrt(_REG) * tgt,
+                          np.zeros(diff.shape[0])])
+    res = lsq_linear(rows, rhs, bounds=(lo, hi), method="trf", lsmr_tol="auto", tol=1e-10,
+                     max_iter=200)
+    u = np.clip(res.x, lo, hi)
+    return u, free_x + gx_mat @ u
+
+
+def forearm_servos(scene, dt: float) -> list[list[ServoModel]]:
+    """Per hand, the servo models of forearm_tx and forearm_ty.
+
+    The other joints are held stiff by their own servos, so a slide moves the whole hand: its
+    inertia is the diagonal of the joint-space mass matrix (subtree mass plus armature), not
+    the effective inertia with the other joints free that
+    :func:`pandora_data.robot.action.actuator_lags` uses for the fingers (that one is 15 %
+    light for the forearm, and a step response in RoboPianist's physics matches this one to
+    0.3 mm rms).
+    """
+    import mujoco
+
+    model = scene.model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    mass = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, mass)
+    out = []
+    for h in range(2):
+        row = []
+        for adr in (scene.tx_qpos[h], scene.joint_qpos(scene.joint_names[h][-1])):
+            act = int(np.nonzero((model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT)
+                                 & (model.actuator_trnid[:, 0] == model.dof_jntid[adr]))[0][0])
+            kp = float(model.actuator_gainprm[act, 0])
+            row.append(ServoModel(float(model.dof_damping[adr]) / kp, float(mass[adr, adr]) / kp, dt))
+        out.append(row)
+    return out
+
+
+def mpc_command(model: ServoModel, target: np.ndarray, weight: np.ndarray,
+                vel_weight: np.ndarray, lo: float, hi: float, x0: float, v0: float) -> float:
+    """First command of a short receding-horizon version of :func:`plan_commands`.
+
+    Solved from the measured state, so whatever pushed the slide off its plan (fingers dragging
+    on keys, the other joints' reaction) is corrected at the next step. Unconstrained least
+    squares, then clipped: over a short horizon the bounds rarely bind and this is ~50x faster
+    than the bounded solver.
+
+    Args:
+        target, weight, vel_weight: (H,) the plan's terms over the next H steps.
+        x0, v0: measured position (m) and velocity (m/s) of the slide.
+
+    Returns:
+        the command for the coming step.
+    """
+    h = len(target)
+    gx, gv, fx, fv = _response(model, h)
+    idx = np.subtract.outer(np.arange(h), np.arange(h))
+    low = idx >= 0
+    g_x = np.where(low, gx[np.clip(idx, 0, None)], 0.0)
+    g_v = np.where(low, gv[np.clip(idx, 0, None)], 0.0)
+    free_x = fx @ np.array([x0, v0])
+    free_v = fv @ np.array([x0, v0])
+    sw = np.sqrt(weight)
+    swv = np.sqrt(vel_weight) * model.dt
+    diff = np.eye(h, k=0)[:-1] - np.eye(h, k=1)[:-1]
+    a = np.vstack([sw[:, None] * g_x, swv[:, None] * g_v, np.sqrt(_REG) * np.eye(h),
+                   np.sqrt(_SMOOTH) * diff])
+    b = np.concatenate([sw * (target - free_x), -swv * free_v, np.sqrt(_REG) * target,
+                        np.zeros(h - 1)])
+    u, *_ = np.linalg.lstsq(a, b, rcond=None)
+    return float(np.clip(u[0], lo, hi))
