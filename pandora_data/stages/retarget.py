@@ -59,6 +59,10 @@ _ILC_GAIN = 0.7
 _GATE_MM = 11.0
 _GATE_LIFT_M = 0.03
 _JOINT_KP = 0.3  # nocturne onset F1 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0)
+_LOOKAHEAD_STEPS = 4  # rollout length before each press: its onset and the tolerance after it
+_LOOK_DEEPER_M = 0.005
+_LOOKAHEAD_ROUNDS = 2
+_LOOK_LIFT_M = 0.02
 _MPC_STEPS = 12  # forearm MPC horizon (0.6 s: longer than the servo's settling time)
 _MAX_TIP_OFF_M = 0.04
 _SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
@@ -66,11 +70,12 @@ _SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
 _TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for
 _JUMP_M = 0.06  # a hand's onset this far (y, centroids) from the keys it holds is a leap
 _MIN_HOLD_STEPS = 2
+_MAX_RELEASE_STEPS = 20  # look this far back for a hold that delays a leap
 _APPROACH_STEPS = 3  # a finger hovers over its key this many steps before pressing it
 _APPROACH_M = 0.02  # ... this far above the key top
 _LIFT_STEPS = 1
 _DROP_MM = 8.0  # a press whose IK error stays above this is dropped (see _drop_unreachable)
-_DROP_CHECK_STEPS = 2
+_DROP_CHECK_STEPS = 3  # nocturne: 16 presses dropped with 2 (onset F1 0.724), 10 with 3 (0.731)
 _HAND_OVER_REACH_M = 0.12  # thumb to the hand's furthest key when it takes the other's note
 _DEFAULT_LEAD_STEPS = 1
 _DEEPER_M = 0.004  # per pass, extra depth for a finger that missed its note
@@ -112,6 +117,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "gate_mm": float(ctx.opt("retarget.gate_mm", _GATE_MM)),
         "forearm_mpc": bool(ctx.opt("retarget.forearm_mpc", True)),
         "joint_kp": float(ctx.opt("retarget.joint_kp", _JOINT_KP)),
+        "lookahead": bool(ctx.opt("retarget.lookahead", True)),
     }
 
 
@@ -410,27 +416,34 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
         fingers = np.arange(5 * h, 5 * h + 5)
         for t0 in np.nonzero(onset[1:, fingers].any(axis=1))[0] + 1:
             new = [f for f in fingers if onset[t0, f]]
-            held = [f for f in fingers if out[t0 - 1, f] >= 0 and f not in new]
-            if not held:
-                continue
-            dist = abs(np.mean(y[led[t0, new]]) - np.mean(y[out[t0 - 1, held]]))
-            if dist < _JUMP_M:  # the hand plays both from about one position: keep holding
-                continue
-            need = int(np.ceil(dist / speed_m_s / dt))
-            for f in held:
-                key = out[t0 - 1, f]
-                start = t0 - 1
+            goal_y = float(np.mean(y[led[t0, new]]))
+            for f in fingers:
+                # The hold of f that is on, or ended most recently, before t0 (a finger that
+                # lifts one step before leaping with the hand counts too).
+                end = t0
+                while end > 0 and out[end - 1, f] < 0 and t0 - end < _MAX_RELEASE_STEPS:
+                    end -= 1
+                if end == 0 or out[end - 1, f] < 0:
+                    continue
+                key = out[end - 1, f]
+                while end < len(out) and out[end, f] == key:  # held on through the onset
+                    end += 1
+                dist = abs(goal_y - y[key])
+                if dist < _JUMP_M:  # the hand plays both from about one position: keep holding
+                    continue
+                need = int(np.ceil(dist / speed_m_s / dt))
+                if end <= t0 - need:
+                    continue
+                start = end - 1
                 while start > 0 and out[start - 1, f] == key:
                     start -= 1
-                end = t0
-                while end < len(out) and out[end, f] == key:
-                    end += 1
                 cut = max(t0 - need, start + _MIN_HOLD_STEPS)
                 out[cut:end, f] = -1
     return out
 
 
-def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params) -> tuple[np.ndarray, int]:
+def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
+                      ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
     """Removes presses the IK cannot reach (beyond the hand's span, across the other hand).
 
     An unreachable press target is not merely missed: the IK spreads its error over the hand,
@@ -440,11 +453,11 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params) -> tuple[np.nd
     met exactly). (Also cutting holds whose error grows later measured worse on nocturne.)
 
     Returns:
-        (key_of_finger without those presses, number of presses dropped).
+        (key_of_finger without those presses, their (start, end, finger, key)).
     """
     limit = params["drop_mm"] * 1e-3
     if limit <= 0:
-        return kof, 0
+        return kof, []
     targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth.copy(),
                                            np.zeros(kof.shape), np.zeros(kof.shape, np.int64),
                                            np.zeros(kof.shape), params)
@@ -569,16 +582,13 @@ class _ContactMap:
                     if digit is not None:
                         self.finger[g] = 5 * h + digit
 
-    def touches(self, physics) -> list[tuple[int, int]]:
-        """(key, finger) pairs in contact now."""
+    def touches(self, view) -> list[tuple[int, int]]:
+        """(key, finger) pairs in contact now, from a :class:`~pandora_data.robot.sim.MjView`."""
+        g1, g2 = view.contacts()
         out = []
-        con = physics.data.contact
-        for i in range(physics.data.ncon):
-            g1, g2 = con.geom1[i], con.geom2[i]
-            if self.key[g1] >= 0 and self.finger[g2] >= 0:
-                out.append((int(self.key[g1]), int(self.finger[g2])))
-            elif self.key[g2] >= 0 and self.finger[g1] >= 0:
-                out.append((int(self.key[g2]), int(self.finger[g1])))
+        for a, b in ((g1, g2), (g2, g1)):
+            hit = (self.key[a] >= 0) & (self.finger[b] >= 0)
+            out += list(zip(self.key[a][hit].tolist(), self.finger[b][hit].tolist(), strict=True))
         return out
 
 
@@ -598,50 +608,88 @@ class _Expert:
     while not over its key (predicted from its velocity) waits above the keys, a finger whose key
     is late going down is pressed deeper. After each step it records those events so the next
     pass can act on them earlier.
+
+    With ``retarget.lookahead`` on, the step before each press it also plays the next
+    ``_LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
+    with each of a few corrections of the pressing fingers (press deeper, aim off by the
+    lateral error the plain rollout showed, press one step earlier, do not wait above a key)
+    and keeps the one whose rollout plays the most onsets with the fewest wrong ones.
     """
 
-    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, clear=None, arm=None):
+    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, plan_actions,
+                 clear=None, arm=None):
         from pandora_data.robot.action import _action_map
 
         self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
         self.goal = goal[:, :schema.NUM_KEYS] > 0.5
         self.q_plan = q_plan
+        self.plan = np.asarray(plan_actions, dtype=np.float64)
         self.mat, self.lo, self.hi = _action_map(ik.scene)
         self.cmap = cmap
         n = len(targets)
         self.want = q_plan @ self.mat.T
         self.joint_kp = params["joint_kp"]
-        self.joint_corr = np.zeros(schema.ACTION_DIM - 1)
-        self.lift_next = np.zeros(schema.NUM_FINGERS)
-        self.deep_next = np.zeros(schema.NUM_FINGERS)
-        self.shift_next = np.zeros(schema.NUM_FINGERS)
         self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
         self.resolves = 0
         self.gated = 0
+        self.chosen = 0
         # Forearm MPC: (terms, servos, lo, hi) from servo_forearm, or None (open-loop plan).
         self.arm_terms, self.servos, self.arm_lo, self.arm_hi = arm if arm else (None,) * 4
-        self.arm_state = np.zeros((2, 4)) if arm else None  # RoboPianist resets to q = 0, at rest
         self.gate_m = params["gate_mm"] * 1e-3
-        self.prev_tips: np.ndarray | None = None
+        self.state = {
+            "joint_corr": np.zeros(schema.ACTION_DIM - 1),
+            "lift": np.zeros(schema.NUM_FINGERS), "deep": np.zeros(schema.NUM_FINGERS),
+            "shift": np.zeros(schema.NUM_FINGERS), "prev_tips": None,
+            # RoboPianist resets the hands to q = 0, at rest.
+            "arm": np.zeros((2, len(_FOREARM_ACTIONS))) if arm else None,
+        }
+        self.mod_z = np.zeros((n, schema.NUM_FINGERS))  # chosen corrections (m)
+        self.mod_y = np.zeros((n, schema.NUM_FINGERS))
+        self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
+        self.lookahead = params["lookahead"]
+        self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
+        prev = np.full_like(led, -1)
+        prev[1:] = led[:-1]
+        self.onsets = (led >= 0) & (led != prev)
+        g_prev = np.zeros_like(self.goal)
+        g_prev[1:] = self.goal[:-1]
+        self.goal_onsets = self.goal & ~g_prev
 
     def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
-        del env  # everything needed was observed after the previous step
+        if k == 0 or self.view is None:  # env.reset() may have recompiled the physics
+            from pandora_data.robot.sim import MjView
+
+            self.view = MjView(env)
+            self.sim = MjView(env, copy=True) if self.lookahead else None
+        if self.sim is not None and k + 1 < len(self.led):
+            self._decide(k)
+        return self._act(k, a)
+
+    def observe(self, k: int, env) -> None:
+        del env
+        self._observe(k, self.view, record=True)
+
+    def _act(self, k: int, a: np.ndarray) -> np.ndarray:
+        st = self.state
         a = np.array(a, dtype=np.float64)
-        a[:schema.ACTION_DIM - 1] += self.joint_corr
-        if self.arm_terms is not None and self.arm_state is not None:
+        a[:schema.ACTION_DIM - 1] += st["joint_corr"]
+        if self.arm_terms is not None and st["arm"] is not None:
             from pandora_data.robot.servo import mpc_command
 
             end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
-            for i in range(4):
+            for i in range(len(_FOREARM_ACTIONS)):
                 h, j = divmod(i, 2)
                 a[_FOREARM_ACTIONS[i]] = mpc_command(
                     self.servos[h][j], self.arm_terms[0, k:end, i], self.arm_terms[1, k:end, i],
                     self.arm_terms[2, k:end, i], float(self.arm_lo[h, j]),
-                    float(self.arm_hi[h, j]), *self.arm_state[:, i])
-        if self.lift_next.any() or self.deep_next.any() or self.shift_next.any():
+                    float(self.arm_hi[h, j]), *st["arm"][:, i])
+        lift = np.where(self.nogate[k] & (st["lift"] == _GATE_LIFT_M), 0.0, st["lift"])
+        dz = lift - st["deep"] + self.mod_z[k]
+        dy = st["shift"] + self.mod_y[k]
+        if dz.any() or dy.any():
             tg = self.targets[k].copy()
-            tg[:, 2] += self.lift_next - self.deep_next
-            tg[:, 1] += self.shift_next
+            tg[:, 2] += dz
+            tg[:, 1] += dy
             self.ik.reset(self.q_plan[k])
             q, _ = self.ik.solve(tg, clear=None if self.clear is None else self.clear[k])
             a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
@@ -649,27 +697,26 @@ class _Expert:
         a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
         return a
 
-    def observe(self, k: int, env) -> None:
+    def _observe(self, k: int, view, record: bool) -> None:
         from pandora_data.piano import geometry
 
-        task, physics = env.task, env.physics
-        lengths = np.concatenate([physics.bind(task.right_hand.actuators).length,
-                                  physics.bind(task.left_hand.actuators).length])
+        st = self.state
+        lengths = view.lengths()
         if self.arm_terms is not None:
-            vel = np.concatenate([physics.bind(task.right_hand.actuators).velocity,
-                                  physics.bind(task.left_hand.actuators).velocity])
-            self.arm_state = np.stack([lengths[_FOREARM_ACTIONS], vel[_FOREARM_ACTIONS]])
+            vel = view.velocities()
+            st["arm"] = np.stack([lengths[_FOREARM_ACTIONS], vel[_FOREARM_ACTIONS]])
         if self.joint_kp > 0:
             # Stiffer finger and wrist servos: the next command adds the tracking error of this
             # step (fingers brushing keys and each other, the weak abduction servos).
             corr = self.joint_kp * (self.want[k] - lengths)
             corr[_FOREARM_ACTIONS] = 0.0
-            self.joint_corr = corr
+            st["joint_corr"] = corr
         n = len(self.goal)
         nxt = min(k + 1, n - 1)
         allowed = self.goal[k] | self.goal[nxt]
-        touches = self.cmap.touches(physics)
-        self.touch_log[k] = touches
+        touches = self.cmap.touches(view)
+        if record:
+            self.touch_log[k] = touches
         lift = np.zeros(schema.NUM_FINGERS)
         shift = np.zeros(schema.NUM_FINGERS)
         g = geometry()
@@ -684,12 +731,11 @@ class _Expert:
             else:
                 lift[f] = _ONLINE_LIFT_M
         deep = np.zeros(schema.NUM_FINGERS)
-        active = task.piano.activation
-        tips = np.concatenate([physics.bind(task.right_hand.fingertip_sites).xpos,
-                               physics.bind(task.left_hand.fingertip_sites).xpos])
-        ahead = tips[:, 1] + (tips[:, 1] - self.prev_tips[:, 1]) if self.prev_tips is not None \
-            else tips[:, 1]
-        self.prev_tips = tips.copy()
+        active = view.activation()
+        tips = view.tips()
+        prev_tips = st["prev_tips"]
+        ahead = tips[:, 1] + (tips[:, 1] - prev_tips[:, 1]) if prev_tips is not None else tips[:, 1]
+        st["prev_tips"] = tips
         for f in range(schema.NUM_FINGERS):
             key = self.led[nxt, f]
             if key < 0 or active[key]:
@@ -698,10 +744,108 @@ class _Expert:
             # than come down on a neighbour.
             if self.gate_m > 0 and abs(ahead[f] - g.center[key, 1]) > self.gate_m:
                 lift[f] = _GATE_LIFT_M
-                self.gated += 1
+                if record:
+                    self.gated += 1
             elif self.goal[min(k, n - 1), key]:
                 deep[f] = _ONLINE_DEEPER_M
-        self.lift_next, self.shift_next, self.deep_next = lift, shift, deep
+        st["lift"], st["shift"], st["deep"] = lift, shift, deep
+
+    def _rollout(self, k: int) -> tuple[int, np.ndarray, set[int], bool]:
+        """Plays steps k.. on the physics copy.
+
+        Returns:
+            (onsets hit minus wrong onsets, fingertips after step k + 1, the fingers that
+            touched the wrongly sounded keys, whether the window went perfectly).
+        """
+        import copy
+
+        saved = copy.deepcopy(self.state)
+        resolves = self.resolves
+        sim = self.sim
+        sim.load()
+        n = len(self.goal)
+        end = min(k + _LOOKAHEAD_STEPS, n)
+        before = sim.activation()
+        played = []
+        touched: dict[tuple[int, int], set[int]] = {}
+        tips = None
+        for s in range(k, end):
+            sim.step(self._act(s, self.plan[s]))
+            self._observe(s, sim, record=False)
+            now = sim.activation()
+            new = np.nonzero(now & ~before)[0]
+            if len(new):
+                touches = self.cmap.touches(sim)
+                for key in new:
+                    played.append((s, int(key)))
+                    touched[(s, int(key))] = {f for kk, f in touches if kk == key}
+            before = now
+            if s == k + 1:
+                tips = sim.tips()
+        self.state = saved
+        self.resolves = resolves
+        tol = _ONSET_TOLERANCE_STEPS
+        hits = goals = 0
+        for t, key in np.argwhere(self.goal_onsets[k + 1:max(end - tol, k + 1)]):
+            t += k + 1
+            goals += 1
+            hits += any(key == pk and abs(ps - t) <= tol for ps, pk in played)
+        wrong = [(ps, pk) for ps, pk in played
+                 if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
+        culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
+        return (hits - len(wrong), tips if tips is not None else sim.tips(), culprits,
+                hits == goals and not wrong)
+
+    def _decide(self, k: int) -> None:
+        """Chooses the corrections of the fingers that start pressing at step k + 1."""
+        from pandora_data.piano import geometry
+
+        g = geometry()
+        fingers = np.nonzero(self.onsets[k + 1])[0]
+        span = slice(k, min(k + _LOOKAHEAD_STEPS - 1, len(self.led)))
+        base, tips, culprits, perfect = self._rollout(k)
+        if perfect:
+            return
+        keys = self.led[k + 1, fingers]
+        err_y = tips[fingers, 1] - g.center[keys, 1]
+        # Fingers that sounded a wrong key and start no press here: lift them (a held key is
+        # let go: its onset has been scored already).
+        lift = np.array(sorted(culprits - set(fingers.tolist())), dtype=np.int64)
+
+        def lift_off():
+            self.mod_z[span, lift] += _LOOK_LIFT_M
+
+        def deeper():
+            self.mod_z[k + 1:span.stop, fingers] -= _LOOK_DEEPER_M
+
+        def aim():
+            self.mod_y[span, fingers] -= err_y
+
+        def earlier():
+            self.mod_z[k, fingers] += self.targets[k + 1, fingers, 2] - self.targets[k, fingers, 2]
+            self.mod_y[k, fingers] += self.targets[k + 1, fingers, 1] - self.targets[k, fingers, 1]
+
+        def no_wait():
+            self.nogate[span, fingers] = True
+
+        # Greedy: the best single correction, then the others on top of it while they help.
+        best = base
+        todo = ([deeper, aim, earlier, no_wait] if len(fingers) else []) + \
+            ([lift_off] if len(lift) else [])
+        for _ in range(_LOOKAHEAD_ROUNDS):
+            best_fn = None
+            for fn in todo:
+                saved = (self.mod_z.copy(), self.mod_y.copy(), self.nogate.copy())
+                fn()
+                score = self._rollout(k)[0]
+                self.mod_z, self.mod_y, self.nogate = saved
+                if score > best:
+                    best, best_fn = score, fn
+            if best_fn is None:
+                break
+            best_fn()
+            todo.remove(best_fn)
+            self.chosen += 1
 
 
 def _learn(depth, lift, lead, shift, kof, rep, goal, touch_log) -> tuple[int, int]:
@@ -806,13 +950,14 @@ def run(ctx: StageContext) -> dict[str, Any]:
                               weights=weights, plan_forearm_for=led, guided=guided)
         arm = (rt.arm_terms, rt._servos, rt._arm_lo, rt._arm_hi) \
             if params["forearm_mpc"] and rt.arm_terms is not None else None
-        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, clear, arm)
+        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, act, clear, arm)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0
         missed, wrong = _learn(depth, lift, lead, shift, kof, rep, goal, expert.touch_log)
         history.append({**_prf4(rep.metrics), "missed": missed, "wrong": wrong,
-                        "online_resolves": expert.resolves, "gated": expert.gated})
+                        "online_resolves": expert.resolves, "gated": expert.gated,
+                        "lookahead_corrections": expert.chosen})
         ctx.log(f"retarget pass {p}: onset F1 {rep.metrics['onset_f1']:.3f}, "
                 f"F1 {rep.metrics['f1']:.3f}, missed {missed}, wrong {wrong}")
         if best is None or rep.metrics["onset_f1"] > best[2].metrics["onset_f1"]:

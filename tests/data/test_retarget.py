@@ -96,6 +96,14 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
     near_led = led.copy()
     near_led[12:20, 5] = near  # a neighbouring key: no leap, the hold stays
     assert (release_for_jumps(near_led, 0.6) == near_led).all()
+    # The same finger leaps after a one-step lift (a re-fingered bass under a chord): its hold
+    # ends early too, not just at the lift.
+    solo = np.full((30, 10), -1)
+    solo[0:11, 9] = chord
+    solo[12:20, 9] = bass
+    out = release_for_jumps(solo, speed_m_s=0.6)
+    assert (out[12:20, 9] == bass).all() and (out[:2, 9] == chord).all()
+    assert (out[6:12, 9] == -1).all()
 
 
 def test_servo_forearm_moves_during_free_time_and_arrives():

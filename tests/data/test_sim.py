@@ -1,0 +1,60 @@
+"""MjView (pandora_data.robot.sim): raw-MuJoCo reads and rollouts of RoboPianist's physics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pretty_midi
+
+from pandora_data.robot.action import qpos_to_action
+from pandora_data.robot.env import make_env
+from pandora_data.robot.scene import hands_scene
+from pandora_data.robot.sim import MjView
+
+
+def _env(tmp_path):
+    midi = tmp_path / "one.mid"
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    inst.notes.append(pretty_midi.Note(80, 60, 0.0, 2.0))
+    pm.instruments.append(inst)
+    pm.write(str(midi))
+    return make_env(midi)
+
+
+def _actions(n: int) -> np.ndarray:
+    rest = qpos_to_action(np.zeros(hands_scene().model.nq)).astype(np.float64)
+    a = np.repeat(rest[None], n, axis=0)
+    a[:, 20] += np.linspace(0.0, 0.05, n)  # right forearm_tx drifts: the state changes
+    return a
+
+
+def test_view_reads_what_dm_control_binds(tmp_path):
+    env = _env(tmp_path)
+    env.reset()
+    for a in _actions(3):
+        env.step(a)
+    view = MjView(env)
+    ph, task = env.physics, env.task
+    assert np.allclose(view.lengths()[:22], ph.bind(task.right_hand.actuators).length)
+    assert np.allclose(view.velocities()[22:], ph.bind(task.left_hand.actuators).velocity)
+    assert np.allclose(view.tips()[5:], ph.bind(task.left_hand.fingertip_sites).xpos)
+    assert (view.activation() == task.piano.activation).all()
+
+
+def test_rollout_on_a_copy_matches_the_environment(tmp_path):
+    env = _env(tmp_path)
+    env.reset()
+    acts = _actions(8)
+    for a in acts[:3]:
+        env.step(a)
+    sim = MjView(env, copy=True)
+    sim.load()
+    for a in acts[3:]:
+        sim.step(a)
+    before = MjView(env).tips()
+    for a in acts[3:]:
+        env.step(a)
+    real = MjView(env)
+    assert np.abs(sim.tips() - real.tips()).max() < 1e-6
+    assert (sim.activation() == real.activation()).all()
+    assert np.abs(real.tips() - before).max() > 1e-3  # the copy moved, the env did not until now
