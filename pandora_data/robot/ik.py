@@ -594,6 +594,10 @@ class HandsIK:
             pin = ~np.isnan(fixed)
             lo[pin] = hi[pin] = np.clip(fixed[pin], lo[pin], hi[pin])
             q_post[pin] = lo[pin]
+            # Start there: a pinned joint far from the warm start would otherwise have to jump
+            # past the trust region in one QP, which the clearance rows can make infeasible.
+            self.q[pin] = lo[pin]
+            self._fk(self.q)
         done = [False, False]
         prev = [np.inf, np.inf]
         scale = [1.0, 1.0]  # trust-region scale per hand, shrunk when a step made things worse

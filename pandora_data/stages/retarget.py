@@ -59,7 +59,9 @@ _ILC_GAIN = 0.7
 _GATE_MM = 11.0
 _GATE_LIFT_M = 0.03
 _JOINT_KP = 0.3  # nocturne onset F1 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0)
-_LOOKAHEAD_STEPS = 4  # rollout length before each press: its onset and the tolerance after it
+# Rollout length: a press led two steps ahead, its onset and the tolerance after it.
+_LOOKAHEAD_STEPS = 5
+_DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
 _LOOK_DEEPER_M = 0.005
 _LOOKAHEAD_ROUNDS = 2
 _LOOK_LIFT_M = 0.02
@@ -750,11 +752,11 @@ class _Expert:
                 deep[f] = _ONLINE_DEEPER_M
         st["lift"], st["shift"], st["deep"] = lift, shift, deep
 
-    def _rollout(self, k: int) -> tuple[int, np.ndarray, set[int], bool]:
+    def _rollout(self, k: int) -> tuple[int, list[np.ndarray], set[int], bool]:
         """Plays steps k.. on the physics copy.
 
         Returns:
-            (onsets hit minus wrong onsets, fingertips after step k + 1, the fingers that
+            (onsets hit minus wrong onsets, fingertips after each step k.., the fingers that
             touched the wrongly sounded keys, whether the window went perfectly).
         """
         import copy
@@ -768,7 +770,7 @@ class _Expert:
         before = sim.activation()
         played = []
         touched: dict[tuple[int, int], set[int]] = {}
-        tips = None
+        tips = []
         for s in range(k, end):
             sim.step(self._act(s, self.plan[s]))
             self._observe(s, sim, record=False)
@@ -780,8 +782,7 @@ class _Expert:
                     played.append((s, int(key)))
                     touched[(s, int(key))] = {f for kk, f in touches if kk == key}
             before = now
-            if s == k + 1:
-                tips = sim.tips()
+            tips.append(sim.tips())
         self.state = saved
         self.resolves = resolves
         tol = _ONSET_TOLERANCE_STEPS
@@ -793,45 +794,42 @@ class _Expert:
         wrong = [(ps, pk) for ps, pk in played
                  if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
         culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
-        return (hits - len(wrong), tips if tips is not None else sim.tips(), culprits,
-                hits == goals and not wrong)
+        tips += [tips[-1]] * (_LOOKAHEAD_STEPS - len(tips))
+        return hits - len(wrong), tips, culprits, hits == goals and not wrong
 
     def _decide(self, k: int) -> None:
-        """Chooses the corrections of the fingers that start pressing at step k + 1."""
+        """Chooses corrections for the fingers that start pressing at steps k + 1 and k + 2."""
         from pandora_data.piano import geometry
 
         g = geometry()
-        fingers = np.nonzero(self.onsets[k + 1])[0]
-        span = slice(k, min(k + _LOOKAHEAD_STEPS - 1, len(self.led)))
         base, tips, culprits, perfect = self._rollout(k)
         if perfect:
             return
-        keys = self.led[k + 1, fingers]
-        err_y = tips[fingers, 1] - g.center[keys, 1]
+        starting = set()
+        todo = []
+        for ahead in range(1, _DECIDE_AHEAD + 1):
+            o = k + ahead
+            if o >= len(self.led):
+                break
+            fingers = np.nonzero(self.onsets[o])[0]
+            if not len(fingers):
+                continue
+            starting |= set(fingers.tolist())
+            span = slice(k, min(o + 2, len(self.led)))
+            err_y = tips[ahead][fingers, 1] - g.center[self.led[o, fingers], 1]
+            todo += self._candidates(k, o, fingers, span, err_y)
         # Fingers that sounded a wrong key and start no press here: lift them (a held key is
         # let go: its onset has been scored already).
-        lift = np.array(sorted(culprits - set(fingers.tolist())), dtype=np.int64)
+        lift = np.array(sorted(culprits - starting), dtype=np.int64)
+        if len(lift):
+            span = slice(k, min(k + _LOOKAHEAD_STEPS - 1, len(self.led)))
 
-        def lift_off():
-            self.mod_z[span, lift] += _LOOK_LIFT_M
+            def lift_off(span=span, lift=lift):
+                self.mod_z[span, lift] += _LOOK_LIFT_M
 
-        def deeper():
-            self.mod_z[k + 1:span.stop, fingers] -= _LOOK_DEEPER_M
-
-        def aim():
-            self.mod_y[span, fingers] -= err_y
-
-        def earlier():
-            self.mod_z[k, fingers] += self.targets[k + 1, fingers, 2] - self.targets[k, fingers, 2]
-            self.mod_y[k, fingers] += self.targets[k + 1, fingers, 1] - self.targets[k, fingers, 1]
-
-        def no_wait():
-            self.nogate[span, fingers] = True
-
+            todo.append(lift_off)
         # Greedy: the best single correction, then the others on top of it while they help.
         best = base
-        todo = ([deeper, aim, earlier, no_wait] if len(fingers) else []) + \
-            ([lift_off] if len(lift) else [])
         for _ in range(_LOOKAHEAD_ROUNDS):
             best_fn = None
             for fn in todo:
@@ -846,6 +844,26 @@ class _Expert:
             best_fn()
             todo.remove(best_fn)
             self.chosen += 1
+
+    def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
+        """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""
+
+        def deeper():
+            self.mod_z[o:span.stop, fingers] -= _LOOK_DEEPER_M
+
+        def aim():
+            self.mod_y[span, fingers] -= err_y
+
+        def earlier():
+            self.mod_z[o - 1, fingers] += (self.targets[o, fingers, 2]
+                                           - self.targets[o - 1, fingers, 2])
+            self.mod_y[o - 1, fingers] += (self.targets[o, fingers, 1]
+                                           - self.targets[o - 1, fingers, 1])
+
+        def no_wait():
+            self.nogate[span, fingers] = True
+
+        return [deeper, aim, earlier, no_wait]
 
 
 def _learn(depth, lift, lead, shift, kof, rep, goal, touch_log) -> tuple[int, int]:
