@@ -50,7 +50,9 @@ from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
 _DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
-_DEFAULT_PASSES = 1  # nocturne: later passes scored lower than the first (0.54 -> 0.53, 0.52)
+# Nocturne onset F1 by pass, with the lookahead: 0.838, 0.774 (and 0.549, 0.531 without it); a
+# pass costs a full closed-loop replay. Songs where learning between passes helps can ask for it.
+_DEFAULT_PASSES = 0
 _DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm meshes are ~15 cm wide: closer, they collide
 _DEFAULT_HOVER_WEIGHT = 0.2
 _ILC_GAIN = 0.7
