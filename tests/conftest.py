@@ -47,3 +47,15 @@ def write_noise_video(path: Path, n: int, width: int, height: int, seed: int = 0
         for p in s.encode():
             c.mux(p)
     return path
+
+
+def write_one_note_midi(path: Path, pitch: int = 60, seconds: float = 2.0) -> Path:
+    """A MIDI file holding one note from time 0 (a short RoboPianist episode to step)."""
+    import pretty_midi
+
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    inst.notes.append(pretty_midi.Note(80, pitch, 0.0, seconds))
+    pm.instruments.append(inst)
+    pm.write(str(path))
+    return path

@@ -7,22 +7,17 @@ import pytest
 
 from pandora_data.robot.scene import hands_scene
 from pandora_data.robot.servo import ServoModel, forearm_servos, mpc_command, plan_commands
+from tests.conftest import write_one_note_midi
 
 _DT = 0.05
 
 
 def test_model_matches_robopianist_physics(tmp_path):
     """A step command to the left forearm_tx in RoboPianist's task, against the model."""
-    pretty_midi = pytest.importorskip("pretty_midi")
     from pandora_data.robot.action import qpos_to_action
     from pandora_data.robot.env import make_env, replay
 
-    midi = tmp_path / "one.mid"
-    pm = pretty_midi.PrettyMIDI()
-    inst = pretty_midi.Instrument(0)
-    inst.notes.append(pretty_midi.Note(80, 60, 0.0, 3.0))
-    pm.instruments.append(inst)
-    pm.write(str(midi))
+    midi = write_one_note_midi(tmp_path / "one.mid", seconds=3.0)
     env = make_env(midi)
     n = 40
     u = np.zeros(n)

@@ -3,22 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
-import pretty_midi
 
 from pandora_data.robot.action import qpos_to_action
 from pandora_data.robot.env import make_env
 from pandora_data.robot.scene import hands_scene
 from pandora_data.robot.sim import MjView
+from tests.conftest import write_one_note_midi
 
 
 def _env(tmp_path):
-    midi = tmp_path / "one.mid"
-    pm = pretty_midi.PrettyMIDI()
-    inst = pretty_midi.Instrument(0)
-    inst.notes.append(pretty_midi.Note(80, 60, 0.0, 2.0))
-    pm.instruments.append(inst)
-    pm.write(str(midi))
-    return make_env(midi)
+    return make_env(write_one_note_midi(tmp_path / "one.mid"))
 
 
 def _actions(n: int) -> np.ndarray:
