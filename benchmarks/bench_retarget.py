@@ -58,7 +58,7 @@ def _ik_rates(targets: np.ndarray, clear: np.ndarray, frames: int = 200) -> tupl
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--passes", type=int, default=None, help="correction passes (default: the stage's)")
     args = ap.parse_args()
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -69,7 +69,8 @@ def main() -> None:
             wd = SongDir.of(tmp, name)
             aligned = wd.aligned_midi
             ctx = StageContext(song=song, wd=wd,
-                               options={"retarget.correction_passes": args.passes},
+                               options={} if args.passes is None else
+                               {"retarget.correction_passes": args.passes},
                                log=lambda m: None)
             t0 = time.perf_counter()
             rep = retarget.run(ctx)

@@ -28,6 +28,8 @@ import numpy as np
 _HORIZON_S = 2.0  # impulse response kept this long: a critically damped servo of 0.1 s is ~1e-8 by then
 _REG = 1e-4  # weight of (u - x*)^2: keeps free-time commands from wandering
 _SMOOTH = 1e-4  # weight of (u_t - u_{t-1})^2
+_ACTIVE_SET_ITERS = 30
+_BOUND_TOL = 1e-9  # m
 
 
 @dataclass(frozen=True)
@@ -128,10 +130,43 @@ def plan_commands(model: ServoModel, target: np.ndarray, weight: np.ndarray,
     tgt = np.asarray(target, dtype=np.float64)
     rhs = np.concatenate([sw * (tgt - free_x), -swv * free_v, np.sqrt(_REG) * tgt,
                           np.zeros(diff.shape[0])])
-    res = lsq_linear(rows, rhs, bounds=(lo, hi), method="trf", lsmr_tol="auto", tol=1e-10,
-                     max_iter=200)
-    u = np.clip(res.x, lo, hi)
+    u = _box_lsq(rows, rhs, lo, hi)
+    if u is None:  # the active set did not settle: the general (slower) solver
+        u = lsq_linear(rows, rhs, bounds=(lo, hi), method="trf", lsmr_tol="auto", tol=1e-10,
+                       max_iter=200).x
+    u = np.clip(u, lo, hi)
     return u, free_x + gx_mat @ u
+
+
+def _box_lsq(a, b: np.ndarray, lo: float, hi: float) -> np.ndarray | None:
+    """``min |a u - b|^2, lo <= u <= hi`` by an active set on the banded normal equations.
+
+    The bounds bind on few steps (leaps that need the whole ctrlrange), so a handful of sparse
+    solves settle it, ~20x faster than ``lsq_linear``. Returns None if it did not settle.
+    """
+    from scipy.sparse.linalg import spsolve
+
+    m = (a.T @ a).tocsc()
+    r = a.T @ b
+    n = len(r)
+    at_lo = np.zeros(n, dtype=bool)
+    at_hi = np.zeros(n, dtype=bool)
+    for _ in range(_ACTIVE_SET_ITERS):
+        u = np.where(at_lo, lo, np.where(at_hi, hi, 0.0))
+        free = ~(at_lo | at_hi)
+        if free.any():
+            rhs = r[free] - m[free][:, ~free] @ u[~free] if (~free).any() else r[free]
+            u[free] = spsolve(m[free][:, free].tocsc(), rhs)
+        grad = m @ u - r  # of the half squared residual
+        over_lo = free & (u < lo - _BOUND_TOL)
+        over_hi = free & (u > hi + _BOUND_TOL)
+        # A bound variable whose gradient points back inside would lower the cost if freed.
+        release = (at_lo & (grad < 0)) | (at_hi & (grad > 0))
+        if not (over_lo.any() or over_hi.any() or release.any()):
+            return u
+        at_lo = (at_lo | over_lo) & ~release
+        at_hi = (at_hi | over_hi) & ~release
+    return None
 
 
 def forearm_servos(scene, dt: float) -> list[list[ServoModel]]:

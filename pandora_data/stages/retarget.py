@@ -55,12 +55,13 @@ _DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under
 _DEFAULT_PASSES = 0
 _DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm meshes are ~15 cm wide: closer, they collide
 _DEFAULT_HOVER_WEIGHT = 0.2
-_ILC_GAIN = 0.7
 # A finger this far (y) from its key when it should come down waits above it. Nocturne onset F1:
 # 0.482 (8 mm), 0.496 (11), 0.466 (14); white keys are 23.5 mm wide.
-_GATE_MM = 11.0
+_GATE_MM = 11.0  # with the lookahead: 8 and 14 mm scored 0.79-0.81 against 0.838
 _GATE_LIFT_M = 0.03
-_JOINT_KP = 0.3  # nocturne onset F1 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0)
+# Nocturne onset F1 before the lookahead: 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0); with
+# it 0.2 and 0.5 scored 0.79-0.81 against 0.838.
+_JOINT_KP = 0.3
 # Rollout length: a press led two steps ahead, its onset and the tolerance after it.
 _LOOKAHEAD_STEPS = 5
 _DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
@@ -68,7 +69,6 @@ _LOOK_DEEPER_M = 0.005
 _LOOKAHEAD_ROUNDS = 2
 _LOOK_LIFT_M = 0.02
 _MPC_STEPS = 12  # forearm MPC horizon (0.6 s: longer than the servo's settling time)
-_MAX_TIP_OFF_M = 0.04
 _SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
 _SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
 _TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for

@@ -75,3 +75,23 @@ def test_mpc_first_command_matches_the_full_plan():
     wv = np.zeros(h)
     u, _ = plan_commands(model, target, w, wv, -1.0, 1.0, x0=0.01, v0=0.2)
     assert mpc_command(model, target, w, wv, -1.0, 1.0, 0.01, 0.2) == pytest.approx(u[0], abs=1e-4)
+
+
+def test_active_set_matches_the_general_bounded_solver():
+    """Many binding bounds (a narrow ctrlrange): the fast path agrees with scipy's lsq_linear."""
+    import pandora_data.robot.servo as servo
+
+    model = ServoModel(0.225, 0.0126, _DT)
+    rng = np.random.default_rng(0)
+    t = 200
+    target = np.cumsum(rng.normal(0.0, 0.03, t))
+    w = (rng.random(t) > 0.5) + 0.01
+    u, _ = plan_commands(model, target, w, w, -0.1, 0.1)
+    saved = servo._box_lsq
+    servo._box_lsq = lambda *args: None  # force the general solver
+    try:
+        ref, _ = plan_commands(model, target, w, w, -0.1, 0.1)
+    finally:
+        servo._box_lsq = saved
+    assert ((u <= -0.1 + 1e-9) | (u >= 0.1 - 1e-9)).sum() > 20  # bounds do bind
+    assert np.abs(u - ref).max() < 1e-3
