@@ -30,10 +30,12 @@ Two actions per step:
   holds a finger above the keys while it is not yet over the key it must press
   (``retarget.gate_mm``), and re-solves the IK of the step when the physics showed a finger
   touching a key it must not play (lift it, or nudge a pressing finger off its neighbour) or a
-  key late going down (press deeper). Between the
-  ``retarget.correction_passes`` passes, missed onsets are pressed deeper and earlier and the
-  fingers that struck wrong keys (known from the contacts) are lifted there. The best pass by
-  note-onset F1 is kept; replaying its ``action`` open loop reproduces its key states.
+  key late going down (press deeper). Before each press (``retarget.lookahead``) it plays the
+  next steps on a copy of the physics with a few corrections and keeps the best one
+  (:meth:`_Expert._decide`). Between optional ``retarget.correction_passes`` (default none),
+  missed onsets are pressed deeper and earlier and the fingers that struck wrong keys (known from
+  the contacts) are lifted there. The best pass by note-onset F1 is kept; replaying its
+  ``action`` open loop reproduces its key states.
 """
 
 from __future__ import annotations
