@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 NUM_KEYS = 88
+ONSET_TOLERANCE_STEPS = 1  # a key-down this many control steps from a goal onset still hits it
 
 
 def _keys(a: np.ndarray) -> np.ndarray:
@@ -62,7 +63,8 @@ def _onsets(on: np.ndarray) -> np.ndarray:
     return np.argwhere(on & ~prev)
 
 
-def onset_f1(key_states: np.ndarray, goals: np.ndarray, tolerance_steps: int = 1) -> dict:
+def onset_f1(key_states: np.ndarray, goals: np.ndarray,
+             tolerance_steps: int = ONSET_TOLERANCE_STEPS) -> dict:
     """Note-onset precision/recall/F1 with a timing tolerance.
 
     Args:

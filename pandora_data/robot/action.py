@@ -19,6 +19,7 @@ from pandora_data.robot.scene import HandsScene, hands_scene
 ACTION_DIM = 45
 HAND_ACTIONS = 22
 SUSTAIN_INDEX = ACTION_DIM - 1
+FOREARM_ACTIONS = np.array([20, 21, 42, 43])  # forearm_tx, forearm_ty of the right, then left hand
 
 
 _MAPS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}

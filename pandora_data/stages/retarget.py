@@ -24,7 +24,8 @@ Two actions per step:
   :mod:`pandora_data.robot.servo`), so a leap starts as soon as the hand is free, and the IK is
   solved again with the forearms where those commands take them. The finger feed-forward starts
   from RoboPianist's zero pose.
-  During the replay (:class:`_Expert`, RoboPianist ``replay``'s controller hook) each step
+  During the replay (:class:`~pandora_data.robot.expert.ClosedLoopExpert`, RoboPianist ``replay``'s
+  controller hook) each step
   re-plans the forearm commands from the measured slide state (receding horizon), adds
   ``retarget.joint_kp`` times the last step's tracking error to the other actuators' commands,
   holds a finger above the keys while it is not yet over the key it must press
@@ -32,7 +33,7 @@ Two actions per step:
   touching a key it must not play (lift it, or nudge a pressing finger off its neighbour) or a
   key late going down (press deeper). Before each press (``retarget.lookahead``) it plays the
   next steps on a copy of the physics with a few corrections and keeps the best one
-  (:meth:`_Expert._decide`). Between optional ``retarget.correction_passes`` (default none),
+  (its ``_decide``). Between optional ``retarget.correction_passes`` (default none),
   missed onsets are pressed deeper and earlier and the fingers that struck wrong keys (known from
   the contacts) are lifted there. The best pass by note-onset F1 is kept; replaying its
   ``action`` open loop reproduces its key states.
@@ -48,6 +49,8 @@ import numpy as np
 
 from pandora_data import schema, tables
 from pandora_data.errors import StageError
+from pandora_data.metrics import ONSET_TOLERANCE_STEPS
+from pandora_data.robot.action import FOREARM_ACTIONS
 from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
@@ -60,17 +63,9 @@ _DEFAULT_HOVER_WEIGHT = 0.2
 # A finger this far (y) from its key when it should come down waits above it. Nocturne onset F1:
 # 0.482 (8 mm), 0.496 (11), 0.466 (14); white keys are 23.5 mm wide.
 _GATE_MM = 11.0  # with the lookahead: 8 and 14 mm scored 0.79-0.81 against 0.838
-_GATE_LIFT_M = 0.03
 # Nocturne onset F1 before the lookahead: 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0); with
 # it 0.2 and 0.5 scored 0.79-0.81 against 0.838.
 _JOINT_KP = 0.3
-# Rollout length: a press led two steps ahead, its onset and the tolerance after it.
-_LOOKAHEAD_STEPS = 5
-_DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
-_LOOK_DEEPER_M = 0.005
-_LOOKAHEAD_ROUNDS = 2
-_LOOK_LIFT_M = 0.02
-_MPC_STEPS = 12  # forearm MPC horizon (0.6 s: longer than the servo's settling time)
 _SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
 _SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
 _TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for
@@ -90,13 +85,8 @@ _MAX_LEAD = 2
 _LIFT_M = 0.015  # per pass, extra height for a finger that pressed a wrong key
 _LIFT_BEFORE_STEPS = 2  # ... starting this many steps before the wrong press
 _SHIFT_M = 0.003  # per pass, y nudge of a pressing finger off a neighbouring key
-_ONLINE_LIFT_M = 0.02  # within a pass: lift a finger touching a key it must not play
-_ONLINE_SHIFT_M = 0.003
-_ONLINE_DEEPER_M = 0.004  # within a pass: press deeper while the key is not yet down
 _RELEASE_M = 0.006  # above the key top between two strikes of the same key
-_ONSET_TOLERANCE_STEPS = 1
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
-_FOREARM_ACTIONS = np.array([20, 21, 42, 43])  # forearm_tx, forearm_ty of each hand
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
 
@@ -174,8 +164,8 @@ class _Retargeter:
 
         self._servos = forearm_servos(s, schema.CONTROL_TIMESTEP_S)
         _, lo, hi = _action_map(s)
-        self._arm_lo = lo[_FOREARM_ACTIONS].reshape(2, 2)
-        self._arm_hi = hi[_FOREARM_ACTIONS].reshape(2, 2)
+        self._arm_lo = lo[FOREARM_ACTIONS].reshape(2, 2)
+        self._arm_hi = hi[FOREARM_ACTIONS].reshape(2, 2)
         self.arm_terms: np.ndarray | None = None
         self.ik_s = 0.0
         self.replay_s = 0.0
@@ -216,7 +206,7 @@ class _Retargeter:
         act = np.concatenate([start, qpos_to_action(res.qpos, sustain)])
         act = lead_compensate(act, schema.CONTROL_TIMESTEP_S)[1:]
         if arm_u is not None:
-            act[:, _FOREARM_ACTIONS] = arm_u
+            act[:, FOREARM_ACTIONS] = arm_u
         return act, res
 
     def replay(self, actions: np.ndarray, controller=None):
@@ -539,7 +529,7 @@ def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: in
 def _roll(kof: np.ndarray, t: int, end: int, f: int, k: int) -> int:
     """Plays a chord too wide for the hand as a quick arpeggio inside the onset tolerance.
 
-    The hand's other notes of the chord sound one step (``_ONSET_TOLERANCE_STEPS``) after
+    The hand's other notes of the chord sound one step (``ONSET_TOLERANCE_STEPS``) after
     their press starts and are released right after, and the unreachable note starts one step
     late, once the hand is free to shift toward it: both land within the tolerance of the
     onset. Edits ``kof`` in place; returns 1 if the chord was rolled.
@@ -555,8 +545,8 @@ def _roll(kof: np.ndarray, t: int, end: int, f: int, k: int) -> int:
         stop = t + 1
         while stop < len(kof) and kof[stop, o] == key:
             stop += 1
-        kof[t + _ONSET_TOLERANCE_STEPS:stop, o] = -1
-    kof[t + _ONSET_TOLERANCE_STEPS:end, f] = k
+        kof[t + ONSET_TOLERANCE_STEPS:stop, o] = -1
+    kof[t + ONSET_TOLERANCE_STEPS:end, f] = k
     return 1
 
 
@@ -566,308 +556,6 @@ def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
     out = np.repeat(values[-1:], len(values), axis=0)
     out[:-lead] = values[lead:]
     return out
-
-
-class _ContactMap:
-    """Which finger (0-9) and which key (0-87) each geom of the env belongs to (-1 if none)."""
-
-    def __init__(self, env):
-        model = env.physics.model
-        self.finger = np.full(model.ngeom, -1, dtype=np.int64)
-        self.key = np.full(model.ngeom, -1, dtype=np.int64)
-        for g in range(model.ngeom):
-            body = model.body(model.geom_bodyid[g]).name
-            name = model.id2name(g, "geom") or ""
-            if "key_geom_" in name:
-                self.key[g] = int(name.rsplit("_", 1)[1])
-                continue
-            leaf = body.rsplit("/", 1)[-1]
-            for h, prefix in enumerate(("rh_", "lh_")):
-                if leaf.startswith(prefix):
-                    digit = _FINGER_OF_LINK.get(leaf[len(prefix):len(prefix) + 2])
-                    if digit is not None:
-                        self.finger[g] = 5 * h + digit
-
-    def touches(self, view) -> list[tuple[int, int]]:
-        """(key, finger) pairs in contact now, from a :class:`~pandora_data.robot.sim.MjView`."""
-        g1, g2 = view.contacts()
-        out = []
-        for a, b in ((g1, g2), (g2, g1)):
-            hit = (self.key[a] >= 0) & (self.finger[b] >= 0)
-            out += list(zip(self.key[a][hit].tolist(), self.finger[b][hit].tolist(), strict=True))
-        return out
-
-
-_FINGER_OF_LINK = {"th": 0, "ff": 1, "mf": 2, "rf": 3, "lf": 4}
-
-
-class _Expert:
-    """Closed-loop corrector around the planned expert action (RoboPianist ``replay`` hook).
-
-    Before step k it (a) re-plans the forearm commands from the measured slide positions and
-    velocities (:func:`pandora_data.robot.servo.mpc_command`; fingers dragging on keys and the
-    wrist's reaction push the slides off the open-loop plan), (b) adds ``joint_kp`` times the
-    last step's tracking error to the other actuators (a stiffer servo: the abduction servos are
-    weak, and a finger brushing a key is deflected by it), and (c) re-solves the IK of step k's
-    targets when the last step showed trouble: a finger touching a key it must not play is
-    lifted (or, when it presses a neighbour, pushed toward its own key), a finger about to press
-    while not over its key (predicted from its velocity) waits above the keys, a finger whose key
-    is late going down is pressed deeper. After each step it records those events so the next
-    pass can act on them earlier.
-
-    With ``retarget.lookahead`` on, the step before each press it also plays the next
-    ``_LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
-    with each of a few corrections of the pressing fingers (press deeper, aim off by the
-    lateral error the plain rollout showed, press one step earlier, do not wait above a key)
-    and keeps the one whose rollout plays the most onsets with the fewest wrong ones.
-    """
-
-    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, plan_actions,
-                 clear=None, arm=None):
-        from pandora_data.robot.action import _action_map
-
-        self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
-        self.goal = goal[:, :schema.NUM_KEYS] > 0.5
-        self.q_plan = q_plan
-        self.plan = np.asarray(plan_actions, dtype=np.float64)
-        self.mat, self.lo, self.hi = _action_map(ik.scene)
-        self.cmap = cmap
-        n = len(targets)
-        self.want = q_plan @ self.mat.T
-        self.joint_kp = params["joint_kp"]
-        self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
-        self.resolves = 0
-        self.gated = 0
-        self.chosen = 0
-        # Forearm MPC: (terms, servos, lo, hi) from servo_forearm, or None (open-loop plan).
-        self.arm_terms, self.servos, self.arm_lo, self.arm_hi = arm if arm else (None,) * 4
-        self.gate_m = params["gate_mm"] * 1e-3
-        self.state = {
-            "joint_corr": np.zeros(schema.ACTION_DIM - 1),
-            "lift": np.zeros(schema.NUM_FINGERS), "deep": np.zeros(schema.NUM_FINGERS),
-            "shift": np.zeros(schema.NUM_FINGERS), "prev_tips": None,
-            # RoboPianist resets the hands to q = 0, at rest.
-            "arm": np.zeros((2, len(_FOREARM_ACTIONS))) if arm else None,
-        }
-        self.mod_z = np.zeros((n, schema.NUM_FINGERS))  # chosen corrections (m)
-        self.mod_y = np.zeros((n, schema.NUM_FINGERS))
-        self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
-        self.lookahead = params["lookahead"]
-        self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
-        prev = np.full_like(led, -1)
-        prev[1:] = led[:-1]
-        self.onsets = (led >= 0) & (led != prev)
-        g_prev = np.zeros_like(self.goal)
-        g_prev[1:] = self.goal[:-1]
-        self.goal_onsets = self.goal & ~g_prev
-
-    def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
-        if k == 0 or self.view is None:  # env.reset() may have recompiled the physics
-            from pandora_data.robot.sim import MjView
-
-            self.view = MjView(env)
-            self.sim = MjView(env, copy=True) if self.lookahead else None
-        if self.sim is not None and k + 1 < len(self.led):
-            self._decide(k)
-        return self._act(k, a)
-
-    def observe(self, k: int, env) -> None:
-        del env
-        self._observe(k, self.view, record=True)
-
-    def _act(self, k: int, a: np.ndarray) -> np.ndarray:
-        st = self.state
-        a = np.array(a, dtype=np.float64)
-        a[:schema.ACTION_DIM - 1] += st["joint_corr"]
-        if self.arm_terms is not None and st["arm"] is not None:
-            from pandora_data.robot.servo import mpc_command
-
-            end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
-            for i in range(len(_FOREARM_ACTIONS)):
-                h, j = divmod(i, 2)
-                a[_FOREARM_ACTIONS[i]] = mpc_command(
-                    self.servos[h][j], self.arm_terms[0, k:end, i], self.arm_terms[1, k:end, i],
-                    self.arm_terms[2, k:end, i], float(self.arm_lo[h, j]),
-                    float(self.arm_hi[h, j]), *st["arm"][:, i])
-        lift = np.where(self.nogate[k] & (st["lift"] == _GATE_LIFT_M), 0.0, st["lift"])
-        dz = lift - st["deep"] + self.mod_z[k]
-        dy = st["shift"] + self.mod_y[k]
-        if dz.any() or dy.any():
-            tg = self.targets[k].copy()
-            tg[:, 2] += dz
-            tg[:, 1] += dy
-            self.ik.reset(self.q_plan[k])
-            q, _ = self.ik.solve(tg, clear=None if self.clear is None else self.clear[k])
-            a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
-            self.resolves += 1
-        a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
-        return a
-
-    def _observe(self, k: int, view, record: bool) -> None:
-        from pandora_data.piano import geometry
-
-        st = self.state
-        lengths = view.lengths()
-        if self.arm_terms is not None:
-            vel = view.velocities()
-            st["arm"] = np.stack([lengths[_FOREARM_ACTIONS], vel[_FOREARM_ACTIONS]])
-        if self.joint_kp > 0:
-            # Stiffer finger and wrist servos: the next command adds the tracking error of this
-            # step (fingers brushing keys and each other, the weak abduction servos).
-            corr = self.joint_kp * (self.want[k] - lengths)
-            corr[_FOREARM_ACTIONS] = 0.0
-            st["joint_corr"] = corr
-        n = len(self.goal)
-        nxt = min(k + 1, n - 1)
-        allowed = self.goal[k] | self.goal[nxt]
-        touches = self.cmap.touches(view)
-        if record:
-            self.touch_log[k] = touches
-        lift = np.zeros(schema.NUM_FINGERS)
-        shift = np.zeros(schema.NUM_FINGERS)
-        g = geometry()
-        for key, f in touches:
-            mine = self.led[nxt, f]
-            if allowed[key] and mine in (key, -1):
-                continue
-            if key == mine:
-                continue
-            if mine >= 0:  # pressing its own key and brushing a neighbour: move off it
-                shift[f] = _ONLINE_SHIFT_M * np.sign(g.center[mine, 1] - g.center[key, 1])
-            else:
-                lift[f] = _ONLINE_LIFT_M
-        deep = np.zeros(schema.NUM_FINGERS)
-        active = view.activation()
-        tips = view.tips()
-        prev_tips = st["prev_tips"]
-        ahead = tips[:, 1] + (tips[:, 1] - prev_tips[:, 1]) if prev_tips is not None else tips[:, 1]
-        st["prev_tips"] = tips
-        for f in range(schema.NUM_FINGERS):
-            key = self.led[nxt, f]
-            if key < 0 or active[key]:
-                continue
-            # Not over its key yet (the hand is still on its way): wait above the keys rather
-            # than come down on a neighbour.
-            if self.gate_m > 0 and abs(ahead[f] - g.center[key, 1]) > self.gate_m:
-                lift[f] = _GATE_LIFT_M
-                if record:
-                    self.gated += 1
-            elif self.goal[min(k, n - 1), key]:
-                deep[f] = _ONLINE_DEEPER_M
-        st["lift"], st["shift"], st["deep"] = lift, shift, deep
-
-    def _rollout(self, k: int) -> tuple[int, list[np.ndarray], set[int], bool]:
-        """Plays steps k.. on the physics copy.
-
-        Returns:
-            (onsets hit minus wrong onsets, fingertips after each step k.., the fingers that
-            touched the wrongly sounded keys, whether the window went perfectly).
-        """
-        import copy
-
-        saved = copy.deepcopy(self.state)
-        resolves = self.resolves
-        sim = self.sim
-        sim.load()
-        n = len(self.goal)
-        end = min(k + _LOOKAHEAD_STEPS, n)
-        before = sim.activation()
-        played = []
-        touched: dict[tuple[int, int], set[int]] = {}
-        tips = []
-        for s in range(k, end):
-            sim.step(self._act(s, self.plan[s]))
-            self._observe(s, sim, record=False)
-            now = sim.activation()
-            new = np.nonzero(now & ~before)[0]
-            if len(new):
-                touches = self.cmap.touches(sim)
-                for key in new:
-                    played.append((s, int(key)))
-                    touched[(s, int(key))] = {f for kk, f in touches if kk == key}
-            before = now
-            tips.append(sim.tips())
-        self.state = saved
-        self.resolves = resolves
-        tol = _ONSET_TOLERANCE_STEPS
-        hits = goals = 0
-        for t, key in np.argwhere(self.goal_onsets[k + 1:max(end - tol, k + 1)]):
-            t += k + 1
-            goals += 1
-            hits += any(key == pk and abs(ps - t) <= tol for ps, pk in played)
-        wrong = [(ps, pk) for ps, pk in played
-                 if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
-        culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
-        tips += [tips[-1]] * (_LOOKAHEAD_STEPS - len(tips))
-        return hits - len(wrong), tips, culprits, hits == goals and not wrong
-
-    def _decide(self, k: int) -> None:
-        """Chooses corrections for the fingers that start pressing at steps k + 1 and k + 2."""
-        from pandora_data.piano import geometry
-
-        g = geometry()
-        base, tips, culprits, perfect = self._rollout(k)
-        if perfect:
-            return
-        starting = set()
-        todo = []
-        for ahead in range(1, _DECIDE_AHEAD + 1):
-            o = k + ahead
-            if o >= len(self.led):
-                break
-            fingers = np.nonzero(self.onsets[o])[0]
-            if not len(fingers):
-                continue
-            starting |= set(fingers.tolist())
-            span = slice(k, min(o + 2, len(self.led)))
-            err_y = tips[ahead][fingers, 1] - g.center[self.led[o, fingers], 1]
-            todo += self._candidates(k, o, fingers, span, err_y)
-        # Fingers that sounded a wrong key and start no press here: lift them (a held key is
-        # let go: its onset has been scored already).
-        lift = np.array(sorted(culprits - starting), dtype=np.int64)
-        if len(lift):
-            span = slice(k, min(k + _LOOKAHEAD_STEPS - 1, len(self.led)))
-
-            def lift_off(span=span, lift=lift):
-                self.mod_z[span, lift] += _LOOK_LIFT_M
-
-            todo.append(lift_off)
-        # Greedy: the best single correction, then the others on top of it while they help.
-        best = base
-        for _ in range(_LOOKAHEAD_ROUNDS):
-            best_fn = None
-            for fn in todo:
-                saved = (self.mod_z.copy(), self.mod_y.copy(), self.nogate.copy())
-                fn()
-                score = self._rollout(k)[0]
-                self.mod_z, self.mod_y, self.nogate = saved
-                if score > best:
-                    best, best_fn = score, fn
-            if best_fn is None:
-                break
-            best_fn()
-            todo.remove(best_fn)
-            self.chosen += 1
-
-    def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
-        """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""
-
-        def deeper():
-            self.mod_z[o:span.stop, fingers] -= _LOOK_DEEPER_M
-
-        def aim():
-            self.mod_y[span, fingers] -= err_y
-
-        def earlier():
-            self.mod_z[o - 1, fingers] += (self.targets[o, fingers, 2]
-                                           - self.targets[o - 1, fingers, 2])
-            self.mod_y[o - 1, fingers] += (self.targets[o, fingers, 1]
-                                           - self.targets[o - 1, fingers, 1])
-
-        def no_wait():
-            self.nogate[span, fingers] = True
-
-        return [deeper, aim, earlier, no_wait]
 
 
 def _learn(depth, lift, lead, shift, kof, rep, goal, touch_log) -> tuple[int, int]:
@@ -884,7 +572,7 @@ def _learn(depth, lift, lead, shift, kof, rep, goal, touch_log) -> tuple[int, in
     key_down[ons[:, 0], ons[:, 1]] = True
     missed = 0
     for t, k in _onsets(true):
-        lo, hi = max(t - _ONSET_TOLERANCE_STEPS, 0), min(t + _ONSET_TOLERANCE_STEPS + 1, n)
+        lo, hi = max(t - ONSET_TOLERANCE_STEPS, 0), min(t + ONSET_TOLERANCE_STEPS + 1, n)
         if key_down[lo:hi, k].any():
             continue
         missed += 1
@@ -956,7 +644,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
     lift = np.zeros(kof.shape)
     shift = np.zeros(kof.shape)
     lead = np.zeros(kof.shape, dtype=np.int64)
-    cmap = _ContactMap(rt.env)
+    from pandora_data.robot.expert import ClosedLoopExpert, ContactMap
+
+    cmap = ContactMap(rt.env)
     best = None
     history = []
     for p in range(params["correction_passes"] + 1):
@@ -972,7 +662,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                               weights=weights, plan_forearm_for=led, guided=guided)
         arm = (rt.arm_terms, rt._servos, rt._arm_lo, rt._arm_hi) \
             if params["forearm_mpc"] and rt.arm_terms is not None else None
-        expert = _Expert(rt.ik, targets, led, goal, res.qpos, cmap, params, act, clear, arm)
+        expert = ClosedLoopExpert(rt.ik, targets, led, goal, res.qpos, cmap, params, act, clear, arm)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0
