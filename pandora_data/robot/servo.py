@@ -21,6 +21,7 @@ brake it on arrival, using the whole ctrlrange as a lever. The impulse response 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,8 +71,12 @@ class ServoModel:
         return xs, vs
 
 
+@functools.lru_cache(maxsize=64)
 def _response(model: ServoModel, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Impulse responses of x and v to one step's command (n,), and to the initial state (n, 2)."""
+    """Impulse responses of x and v to one step's command (n,), and to the initial state (n, 2).
+
+    Cached: the expert's forearm MPC asks for the same few models every control step.
+    """
     a, b = model.discrete()
     gx, gv = np.empty(n), np.empty(n)
     fx, fv = np.empty((n, 2)), np.empty((n, 2))
@@ -82,6 +87,8 @@ def _response(model: ServoModel, n: int) -> tuple[np.ndarray, np.ndarray, np.nda
         fx[k], fv[k] = p[0], p[1]
         s = a @ s
         p = a @ p
+    for arr in (gx, gv, fx, fv):
+        arr.setflags(write=False)  # cached: shared by every caller
     return gx, gv, fx, fv
 
 
@@ -215,19 +222,28 @@ def mpc_command(model: ServoModel, target: np.ndarray, weight: np.ndarray,
         the command for the coming step.
     """
     h = len(target)
-    gx, gv, fx, fv = _response(model, h)
-    idx = np.subtract.outer(np.arange(h), np.arange(h))
-    low = idx >= 0
-    g_x = np.where(low, gx[np.clip(idx, 0, None)], 0.0)
-    g_v = np.where(low, gv[np.clip(idx, 0, None)], 0.0)
+    g_x, g_v, fx, fv, diff = _mpc_matrices(model, h)
     free_x = fx @ np.array([x0, v0])
     free_v = fv @ np.array([x0, v0])
     sw = np.sqrt(weight)
     swv = np.sqrt(vel_weight) * model.dt
-    diff = np.eye(h, k=0)[:-1] - np.eye(h, k=1)[:-1]
     a = np.vstack([sw[:, None] * g_x, swv[:, None] * g_v, np.sqrt(_REG) * np.eye(h),
                    np.sqrt(_SMOOTH) * diff])
     b = np.concatenate([sw * (target - free_x), -swv * free_v, np.sqrt(_REG) * target,
                         np.zeros(h - 1)])
     u, *_ = np.linalg.lstsq(a, b, rcond=None)
     return float(np.clip(u[0], lo, hi))
+
+
+@functools.lru_cache(maxsize=64)
+def _mpc_matrices(model: ServoModel, h: int) -> tuple[np.ndarray, ...]:
+    """Lower-triangular response matrices of x and v over h steps, free responses, differences."""
+    gx, gv, fx, fv = _response(model, h)
+    idx = np.subtract.outer(np.arange(h), np.arange(h))
+    low = idx >= 0
+    g_x = np.where(low, gx[np.clip(idx, 0, None)], 0.0)
+    g_v = np.where(low, gv[np.clip(idx, 0, None)], 0.0)
+    diff = np.eye(h, k=0)[:-1] - np.eye(h, k=1)[:-1]
+    for arr in (g_x, g_v, diff):
+        arr.setflags(write=False)
+    return g_x, g_v, fx, fv, diff

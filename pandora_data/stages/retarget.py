@@ -128,6 +128,15 @@ def _fit_length(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
 
+def _press_end(kof: np.ndarray, t: int, f: int) -> int:
+    """The step after the run of finger f's key that covers step t (t's key held from t on)."""
+    key = kof[t, f]
+    end = t + 1
+    while end < len(kof) and kof[end, f] == key:
+        end += 1
+    return end
+
+
 def _led(key_of_finger: np.ndarray, lead: int) -> np.ndarray:
     """Each finger's press schedule shifted ``lead`` steps earlier (gaps between presses kept)."""
     if lead <= 0:
@@ -166,7 +175,6 @@ class _Retargeter:
         _, lo, hi = _action_map(s)
         self._arm_lo = lo[FOREARM_ACTIONS].reshape(2, 2)
         self._arm_hi = hi[FOREARM_ACTIONS].reshape(2, 2)
-        self.arm_terms: np.ndarray | None = None
         self.ik_s = 0.0
         self.replay_s = 0.0
         self.ik_frames = 0
@@ -181,6 +189,11 @@ class _Retargeter:
         With ``plan_forearm_for`` (the led press schedule), the forearm commands are planned
         against the servos (:func:`servo_forearm`) and the IK is solved again with the forearms
         held where those commands will take them, the fingers and wrist making up the difference.
+
+        Returns:
+            (actions (T, 45), the IK result, and with ``plan_forearm_for`` the forearm MPC's
+            ``(terms, servos, lo, hi)`` for :class:`~pandora_data.robot.expert.ClosedLoopExpert`,
+            else None).
         """
         from pandora_data.robot.action import lead_compensate, qpos_to_action
 
@@ -188,13 +201,14 @@ class _Retargeter:
         self.ctx.progress(desc, n, 0)
         t0 = time.perf_counter()
         res = self.ik.solve_trajectory(targets, clear=clear, weights=weights)
-        arm_u = None
+        arm_u = arm = None
         if plan_forearm_for is not None:
             self.ik_frames += n
             self.ik_iters += int(res.iterations.sum())
-            fixed, arm_u, self.arm_terms = servo_forearm(
+            fixed, arm_u, terms = servo_forearm(
                 res.qpos, plan_forearm_for, guided, self._forearm_qpos, self._servos,
                 self._arm_lo, self._arm_hi)
+            arm = (terms, self._servos, self._arm_lo, self._arm_hi)
             res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
         self.ctx.progress(desc, n, n)
         self.ik_s += time.perf_counter() - t0
@@ -207,7 +221,7 @@ class _Retargeter:
         act = lead_compensate(act, schema.CONTROL_TIMESTEP_S)[1:]
         if arm_u is not None:
             act[:, FOREARM_ACTIONS] = arm_u
-        return act, res
+        return act, res, arm
 
     def replay(self, actions: np.ndarray, controller=None):
         from pandora_data.robot.env import replay
@@ -422,8 +436,7 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
                 if end == 0 or out[end - 1, f] < 0:
                     continue
                 key = out[end - 1, f]
-                while end < len(out) and out[end, f] == key:  # held on through the onset
-                    end += 1
+                end = _press_end(out, end - 1, f)  # it may be held on through the onset
                 dist = abs(goal_y - y[key])
                 if dist < _JUMP_M:  # the hand plays both from about one position: keep holding
                     continue
@@ -471,9 +484,7 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
     prev[1:] = kof[:-1]
     for t, f in np.argwhere((kof >= 0) & (kof != prev)):
         k = kof[t, f]
-        end = t
-        while end < len(kof) and kof[end, f] == k:
-            end += 1
+        end = _press_end(kof, t, f)
         s0 = max(t - base, 0)  # the led press starts ``base`` steps before the onset
         err = res.error[s0:min(s0 + _DROP_CHECK_STEPS, len(kof)), f]
         if np.nanmin(err) > limit:
@@ -541,11 +552,7 @@ def _roll(kof: np.ndarray, t: int, end: int, f: int, k: int) -> int:
     if not chord:
         return 0
     for o in chord:
-        key = kof[t, o]
-        stop = t + 1
-        while stop < len(kof) and kof[stop, o] == key:
-            stop += 1
-        kof[t + ONSET_TOLERANCE_STEPS:stop, o] = -1
+        kof[t + ONSET_TOLERANCE_STEPS:_press_end(kof, t, o), o] = -1
     kof[t + ONSET_TOLERANCE_STEPS:end, f] = k
     return 1
 
@@ -627,7 +634,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     # Nominal: raw human targets (scaled), no press / clearance correction.
     nominal_targets = ik_mod.robot_targets(fingertips, np.full_like(kof, -1),
                                            clearance_m=-np.inf, hand_scale=params["hand_scale"])
-    nominal, _ = rt.actions(nominal_targets, sustain, "retarget nominal IK")
+    nominal, _, _ = rt.actions(nominal_targets, sustain, "retarget nominal IK")
     nominal_rep = rt.replay(nominal)
 
     depth = np.full(kof.shape, params["press_depth_m"])
@@ -658,10 +665,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
         # Presses first: hovering fingers only need to stay clear of the keys (a hard IK
         # constraint), so their human positions are a weak preference.
         weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
-        act, res = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
-                              weights=weights, plan_forearm_for=led, guided=guided)
-        arm = (rt.arm_terms, rt._servos, rt._arm_lo, rt._arm_hi) \
-            if params["forearm_mpc"] and rt.arm_terms is not None else None
+        act, res, arm = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
+                                   weights=weights, plan_forearm_for=led, guided=guided)
+        if not params["forearm_mpc"]:
+            arm = None
         expert = ClosedLoopExpert(rt.ik, targets, led, goal, res.qpos, cmap, params, act, clear, arm)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
