@@ -39,6 +39,7 @@ _DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
 _DEFAULT_CLEARANCE_M = 0.015
 _DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm-to-forearm y distance; the forearms are 15 cm wide
 _DEFAULT_MAX_ITERS = 12
+_SETTLE_SOLVES = 4  # extra solves of the first step, from the rest pose
 _DEFAULT_TOL_M = 5e-4  # stop iterating once every active fingertip is within 0.5 mm
 _STALL_M = 5e-5  # stop iterating when the worst error improves less than this per iteration
 _POSTURE_COST = 1e-3
@@ -294,25 +295,7 @@ class MinkHandsIK:
             progress: optional ``progress(n_done)`` callback.
             weights: optional (T, 10) per-step fingertip weights (see :meth:`solve`).
         """
-        t = len(targets)
-        nq = self.scene.model.nq
-        out = IKResult(np.zeros((t, nq)), np.zeros((t, NUM_FINGERS, 3)),
-                       np.full((t, NUM_FINGERS), np.nan), np.zeros(t, dtype=np.int64))
-        self.reset(q0)
-        if t and q0 is None:
-            for _ in range(4):  # settle onto the first targets before timing matters
-                self.solve(targets[0], None if weights is None else weights[0])
-        for k in range(t):
-            q, iters = self.solve(targets[k], None if weights is None else weights[k])
-            out.qpos[k] = q
-            out.iterations[k] = iters
-            out.achieved[k] = self.fingertips()
-            active = ~np.isnan(targets[k]).any(axis=1)
-            out.error[k, active] = np.linalg.norm(out.achieved[k, active] - targets[k, active],
-                                                  axis=1)
-            if progress is not None:
-                progress(k + 1)
-        return out
+        return _solve_trajectory(self, targets, q0, progress, weights)
 
 
 # Fast per-hand solver (HandsIK) ------------------------------------------------------------
@@ -661,29 +644,39 @@ class HandsIK:
             clear: optional (T, 10) per-step clearance mask (see :meth:`solve`).
             fixed: optional (T, nq) joint positions to hold per step, NaN = free.
         """
-        t = len(targets)
-        nq = self.model.nq
-        out = IKResult(np.zeros((t, nq)), np.zeros((t, NUM_FINGERS, 3)),
-                       np.full((t, NUM_FINGERS), np.nan), np.zeros(t, dtype=np.int64))
-        self.reset(q0)
+        return _solve_trajectory(self, targets, q0, progress, weights, clear, fixed)
 
-        def at(a, k):
-            return None if a is None else a[k]
 
-        if t and q0 is None:
-            for _ in range(4):  # settle onto the first targets before timing matters
-                self.solve(targets[0], at(weights, 0), at(clear, 0), at(fixed, 0))
-        for k in range(t):
-            q, iters = self.solve(targets[k], at(weights, k), at(clear, k), at(fixed, k))
-            out.qpos[k] = q
-            out.iterations[k] = iters
-            out.achieved[k] = self.data.site_xpos[self.site_ids]
-            active = ~np.isnan(targets[k]).any(axis=1)
-            out.error[k, active] = np.linalg.norm(out.achieved[k, active] - targets[k, active],
-                                                  axis=1)
-            if progress is not None:
-                progress(k + 1)
-        return out
+def _solve_trajectory(solver, targets: np.ndarray, q0: np.ndarray | None, progress,
+                      *per_step: np.ndarray | None) -> IKResult:
+    """The step loop both solvers share: warm starts, the settling solve, the per-step record.
+
+    ``per_step`` are the optional (T, ...) arrays passed on, row by row, after the targets to
+    ``solver.solve`` (weights, and for :class:`HandsIK` clear and fixed).
+    """
+    t = len(targets)
+    nq = solver.scene.model.nq
+    out = IKResult(np.zeros((t, nq)), np.zeros((t, NUM_FINGERS, 3)),
+                   np.full((t, NUM_FINGERS), np.nan), np.zeros(t, dtype=np.int64))
+    solver.reset(q0)
+
+    def row(k):
+        return [None if a is None else a[k] for a in per_step]
+
+    if t and q0 is None:
+        for _ in range(_SETTLE_SOLVES):  # settle onto the first targets before timing matters
+            solver.solve(targets[0], *row(0))
+    for k in range(t):
+        q, iters = solver.solve(targets[k], *row(k))
+        out.qpos[k] = q
+        out.iterations[k] = iters
+        out.achieved[k] = solver.fingertips()
+        active = ~np.isnan(targets[k]).any(axis=1)
+        out.error[k, active] = np.linalg.norm(out.achieved[k, active] - targets[k, active],
+                                              axis=1)
+        if progress is not None:
+            progress(k + 1)
+    return out
 
 
 FOREARM_TX_SUFFIX = "forearm_tx"
