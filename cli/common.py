@@ -27,12 +27,14 @@ with warnings.catch_warnings():
 
 
 @contextlib.contextmanager
-def fail_on_user_error() -> Iterator[None]:
-    """Turns :class:`PandoraError` into ``error: <message>`` and exit code 2, no traceback."""
+def fail_on_user_error(exit_code: int = 2, also: tuple[type[Exception], ...] = ()
+                       ) -> Iterator[None]:
+    """Turns :class:`PandoraError` (and ``also``) into ``error: <message>`` and ``exit_code``,
+    no traceback."""
     from pandora_data.errors import PandoraError
 
     try:
         yield
-    except PandoraError as e:
+    except (PandoraError, *also) as e:
         console.print(f"[red]error:[/red] {e}", soft_wrap=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(exit_code) from None

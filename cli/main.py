@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 
 from cli.common import console as _err  # also silences third-party import noise
+from cli.common import fail_on_user_error
 from pandora_data.errors import PandoraError
 
 app = typer.Typer(
@@ -34,10 +35,8 @@ def _user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
-        except (PandoraError, ValueError) as e:
-            _err.print(f"[red]error:[/] {e}", highlight=False, soft_wrap=True)
-            raise typer.Exit(1) from None
+            with fail_on_user_error(exit_code=1, also=(ValueError,)):
+                return fn(*args, **kwargs)
         except KeyboardInterrupt:
             _err.print("interrupted (progress so far is checkpointed; use --resume)")
             raise typer.Exit(130) from None
