@@ -59,3 +59,12 @@ def write_one_note_midi(path: Path, pitch: int = 60, seconds: float = 2.0) -> Pa
     pm.instruments.append(inst)
     pm.write(str(path))
     return path
+
+
+def put_hands_qpos(env, scene, q) -> None:
+    """Sets RoboPianist's two hands to a hands-model configuration ``q`` (nq,) and runs forward."""
+    task, physics = env.task, env.physics
+    state = q[scene.qpos_of_state]
+    physics.bind(task.right_hand.joints).qpos = state[:26]
+    physics.bind(task.left_hand.joints).qpos = state[26:]
+    physics.forward()

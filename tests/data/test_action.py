@@ -8,6 +8,7 @@ import pytest
 
 from pandora_data.robot.action import ACTION_DIM, action_names, lead_compensate, qpos_to_action
 from pandora_data.robot.scene import hands_scene
+from tests.conftest import put_hands_qpos
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +44,7 @@ def test_action_equals_env_transmission_lengths(env):
     task = env.task
     for _ in range(3):
         q = _random_qpos(rng)
-        state = q[scene.qpos_of_state]
-        physics.bind(task.right_hand.joints).qpos = state[:26]
-        physics.bind(task.left_hand.joints).qpos = state[26:]
-        physics.forward()
+        put_hands_qpos(env, scene, q)
         lengths = np.concatenate([physics.bind(task.right_hand.actuators).length,
                                   physics.bind(task.left_hand.actuators).length])
         spec = env.action_spec()

@@ -19,23 +19,13 @@ from pandora_data.runner import StageContext, run_stage
 from pandora_data.stages import calibrate
 from pandora_data.vision import keyboard as kb
 from pandora_data.workdir import SongDir
+from tests.data.keyboard_views import DOCUMENTED_KEYS, view
 
 W, H = 640, 360
 FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "piano"
 LO, HI = 36, 84
 CORNERS = [(40, 262), (600, 272), (585, 150), (52, 138)]
-DOCUMENTED_KEYS = {"homography", "image_size", "frame_index", "method", "pitch_range", "keys",
-                   "residual_px", "confidence", "player_side"}
 _N_FRAMES = 30
-
-
-def _view(lo: int, hi: int, corners) -> np.ndarray:
-    m = kb._model()
-    y0 = kb._key_y(lo) - 0.5 * m.pitch_m
-    y1 = kb._key_y(hi) + 0.5 * m.pitch_m
-    src = np.array([[m.white_front, y0], [m.white_front, y1], [m.back, y1], [m.back, y0]])
-    return cv2.getPerspectiveTransform(src.astype(np.float32),
-                                       np.array(corners, np.float32)).astype(float)
 
 
 def _hand_centres(i: int) -> list[tuple[float, float]]:
@@ -75,7 +65,7 @@ def _song_dir(tmp: Path, sid: str, frames_bgr, pitches=range(40, 80)) -> SongDir
 
 
 def _keyboard_frames(hands: bool = True) -> list[np.ndarray]:
-    img = kb.render_model_keyboard(_view(LO, HI, CORNERS), (W, H), (LO, HI))
+    img = kb.render_model_keyboard(view(LO, HI, CORNERS), (W, H), (LO, HI))
     out = []
     for i in range(_N_FRAMES):
         f = img.copy()
@@ -118,7 +108,7 @@ def test_stage_detects_the_keyboard_and_writes_its_outputs(tmp_path, synth_frame
     assert doc["pitch_range"] == [LO, HI] and doc["image_size"] == [W, H]
     assert 0 <= doc["frame_index"] < _N_FRAMES
     # the homography maps C4's centre pixel onto C4
-    g_true = _view(LO, HI, CORNERS)
+    g_true = view(LO, HI, CORNERS)
     c4 = piano.geometry().center[piano.pitch_to_key(60), :2]
     uv = kb._apply(g_true, c4[None])
     xy = kb._apply(np.asarray(doc["homography"]), uv)[0]
@@ -181,7 +171,7 @@ def test_stage_override_path(tmp_path, synth_frames):
     assert rep["inputs"]["params"]["value"]["override"]["lowest_pitch"] == LO
     doc = json.loads(wd.keyboard.read_text())
     assert set(doc) == DOCUMENTED_KEYS and doc["method"] == "override"
-    g_true = _view(LO, HI, CORNERS)
+    g_true = view(LO, HI, CORNERS)
     assert np.allclose(np.asarray(doc["homography"]), np.linalg.inv(g_true) /
                        np.linalg.inv(g_true)[2, 2], atol=1e-6)
     assert wd.keyboard_overlay.exists()

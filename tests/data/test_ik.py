@@ -9,6 +9,7 @@ import pretty_midi
 from pandora_data.piano import geometry, pitch_to_key
 from pandora_data.robot.ik import HandsIK, IKOptions, robot_targets
 from pandora_data.robot.scene import hands_scene
+from tests.conftest import put_hands_qpos
 
 
 def test_scene_places_hands_as_robopianist(tmp_path):
@@ -31,11 +32,8 @@ def test_scene_places_hands_as_robopianist(tmp_path):
     data.qpos[:] = q
     mujoco.mj_kinematics(model, data)
     ours = data.site_xpos[[scene.site_id(s) for s in scene.fingertip_sites]]
+    put_hands_qpos(env, scene, q)
     task, physics = env.task, env.physics
-    state = q[scene.qpos_of_state]
-    physics.bind(task.right_hand.joints).qpos = state[:26]
-    physics.bind(task.left_hand.joints).qpos = state[26:]
-    physics.forward()
     theirs = np.concatenate([physics.bind(task.right_hand.fingertip_sites).xpos,
                              physics.bind(task.left_hand.fingertip_sites).xpos])
     np.testing.assert_allclose(ours, theirs, atol=1e-9)
