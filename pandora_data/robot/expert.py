@@ -15,6 +15,7 @@ import numpy as np
 from pandora_data import schema
 from pandora_data.metrics import ONSET_TOLERANCE_STEPS
 from pandora_data.robot.action import FOREARM_ACTIONS
+from pandora_data.robot.schedule import press_starts, step_before
 
 _GATE_LIFT_M = 0.03
 # Rollout length: a press led two steps ahead, its onset and the tolerance after it.
@@ -115,12 +116,8 @@ class ClosedLoopExpert:
         self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
         self.lookahead = params["lookahead"]
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
-        prev = np.full_like(led, -1)
-        prev[1:] = led[:-1]
-        self.onsets = (led >= 0) & (led != prev)
-        g_prev = np.zeros_like(self.goal)
-        g_prev[1:] = self.goal[:-1]
-        self.goal_onsets = self.goal & ~g_prev
+        self.onsets = press_starts(led)
+        self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)
 
     def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
         if k == 0 or self.view is None:  # env.reset() may have recompiled the physics

@@ -51,6 +51,7 @@ from pandora_data import schema, tables
 from pandora_data.errors import StageError
 from pandora_data.metrics import ONSET_TOLERANCE_STEPS
 from pandora_data.robot.action import FOREARM_ACTIONS
+from pandora_data.robot.schedule import press_starts, step_after, step_before
 from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
@@ -267,10 +268,7 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
     from pandora_data.piano import geometry
 
     g = geometry()
-    prev = np.full_like(led, -1)
-    prev[1:] = led[:-1]
-    nxt = np.full_like(led, -1)
-    nxt[:-1] = led[1:]
+    prev, nxt = step_before(led), step_after(led)
     gap = hover & (prev >= 0) & (prev == nxt)
     for t, f in np.argwhere(gap):
         k = prev[t, f]
@@ -293,9 +291,7 @@ def _shape_ahead(targets: np.ndarray, led: np.ndarray, base: int) -> None:
     """
     n = len(led)
     src = targets.copy()
-    prev = np.full_like(led, -1)
-    prev[1:] = led[:-1]
-    for t, f in np.argwhere((led >= 0) & (led != prev)):
+    for t, f in np.argwhere(press_starts(led)):
         at = min(t + base, n - 1)
         hand = range(5 * (f // 5), 5 * (f // 5) + 5)
         for s in range(max(t - _APPROACH_STEPS, 0), at):
@@ -319,9 +315,7 @@ def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
     n = len(led)
     guided = np.zeros(led.shape, dtype=bool)
     press = np.stack([g.press_point(int(i)) for i in range(len(g.top_z))])
-    prev = np.full_like(led, -1)
-    prev[1:] = led[:-1]
-    for t, f in np.argwhere((led >= 0) & (led != prev)):
+    for t, f in np.argwhere(press_starts(led)):
         k = led[t, f]
         for s in range(t - 1, max(t - 1 - _APPROACH_STEPS, -1), -1):
             if led[s, f] >= 0 or guided[s, f]:
@@ -330,9 +324,7 @@ def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
             targets[s, f, 2] = max(targets[s, f, 2], g.top_z[k] + _APPROACH_M) \
                 if not np.isnan(targets[s, f, 2]) else g.top_z[k] + _APPROACH_M
             guided[s, f] = True
-    nxt = np.full_like(led, -1)
-    nxt[:-1] = led[1:]
-    for t, f in np.argwhere((led >= 0) & (nxt < 0)):
+    for t, f in np.argwhere((led >= 0) & (step_after(led) < 0)):
         k = led[t, f]
         for s in range(t + 1, min(t + 1 + _LIFT_STEPS, n)):
             if led[s, f] >= 0 or guided[s, f]:
@@ -419,9 +411,7 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
     if speed_m_s <= 0:
         return out
     y = geometry().center[:, 1]
-    prev = np.full_like(led, -1)
-    prev[1:] = led[:-1]
-    onset = (led >= 0) & (led != prev)
+    onset = press_starts(led)
     for h in range(2):
         fingers = np.arange(5 * h, 5 * h + 5)
         for t0 in np.nonzero(onset[1:, fingers].any(axis=1))[0] + 1:
@@ -480,9 +470,7 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
     base = params["lead_steps"]
     out = kof.copy()
     dropped = []
-    prev = np.full_like(kof, -1)
-    prev[1:] = kof[:-1]
-    for t, f in np.argwhere((kof >= 0) & (kof != prev)):
+    for t, f in np.argwhere(press_starts(kof)):
         k = kof[t, f]
         end = _press_end(kof, t, f)
         s0 = max(t - base, 0)  # the led press starts ``base`` steps before the onset
