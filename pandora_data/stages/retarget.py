@@ -481,8 +481,8 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
     return out, dropped
 
 
-def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: int,
-              roll: bool = True) -> tuple[np.ndarray, int, int]:
+def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: int
+              ) -> tuple[np.ndarray, int, int]:
     """Gives presses one hand cannot reach to the other hand's thumb, where it is free.
 
     A left hand stretched over a wide chord cannot reach its top note with the thumb (the
@@ -496,7 +496,9 @@ def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: in
         presses: (start, end, finger, key) of the unreachable presses.
         pad: steps before a press the finger must be free (approach and lead).
 
-    Presses neither thumb can take are rolled (:func:`_roll`) where ``roll`` is set.
+    Where that thumb is free but its hand plays on the wrong side of the note or too far from
+    it, the chord is rolled instead (:func:`_roll`); where the thumb is busy, the press stays
+    unreachable.
 
     Returns:
         (the new schedule, presses handed over, chords rolled).
@@ -517,8 +519,7 @@ def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: in
         # The right hand (other == 0) plays above the note, the left hand below it.
         side = ys - y[k] if other == 0 else y[k] - ys
         if len(ys) and (side.min() <= 0 or side.max() > _HAND_OVER_REACH_M):
-            if roll:
-                rolled += _roll(out, t, end, f, k)
+            rolled += _roll(out, t, end, f, k)
             continue
         out[t:end, thumb] = k
         moved += 1
