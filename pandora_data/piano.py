@@ -15,6 +15,14 @@ import numpy as np
 NUM_KEYS = 88
 LOWEST_PITCH = 21  # A0
 HIGHEST_PITCH = LOWEST_PITCH + NUM_KEYS - 1  # C8
+# Where along a key a fingertip presses it, as a share of the key's half length in front of its
+# centre.
+_PRESS_FRACTION = 0.5
+# The Shadow Hand's thumb is short and hangs below the palm's front: with the wrist flexed to its
+# limit it reaches only ~4 mm below a white key top at the fingers' press point, but 12-20 mm at
+# 0.8 (measured on nocturne's left-thumb notes). The key pivots at its back, so the front needs
+# more travel (8 mm there against 6.5 mm to sound), still well inside that reach.
+_THUMB_PRESS_FRACTION = 0.8
 _BLACK_PITCH_CLASSES = frozenset({1, 3, 6, 8, 10})  # C#, D#, F#, G#, A#
 
 
@@ -56,13 +64,23 @@ class KeyboardGeometry:
                 return int(sel[np.argmax(hit)])
         return None
 
-    def press_point(self, key: int) -> np.ndarray:
-        """(3,) where a fingertip presses the key: on the top, toward the player's end (m)."""
+    def press_point(self, key: int, thumb: bool = False) -> np.ndarray:
+        """(3,) where a fingertip presses the key: on the top, toward the player's end (m).
+
+        Args:
+            key: key index 0..87.
+            thumb: the point for a thumb, nearer the front edge (see ``_THUMB_PRESS_FRACTION``).
+        """
         c, h = self.center[key], self.half_size[key]
         # Press a little behind the front edge: white keys in front of the black keys, black keys
         # near their tip, as pianists do.
-        x = c[0] + 0.5 * h[0]
+        x = c[0] + (_THUMB_PRESS_FRACTION if thumb else _PRESS_FRACTION) * h[0]
         return np.array([x, c[1], c[2] + h[2]])
+
+    def press_points(self) -> np.ndarray:
+        """(2, 88, 3) :meth:`press_point` of every key: row 0 for a finger, row 1 for a thumb."""
+        return np.stack([[self.press_point(k, thumb) for k in range(len(self.top_z))]
+                         for thumb in (False, True)])
 
 
 def is_black(pitch: int) -> bool:

@@ -25,6 +25,7 @@ NUM_KEYS = 88
 GOAL_DIM = NUM_KEYS + 1  # 88 keys + sustain.
 N_STEPS_LOOKAHEAD = 10  # RoboPianist default: goal obs holds the current step + 10 ahead.
 NUM_FINGERS = 10
+FINGERS_PER_HAND = NUM_FINGERS // 2  # thumb first: finger % FINGERS_PER_HAND == 0 is a thumb
 HAND_JOINTS = 26  # robopianist ShadowHand joints_pos observable, per hand.
 HAND_ACTIONS = 22  # 20 actuators (coupled J1+J2 tendons) + forearm tx, ty, per hand.
 ACTION_DIM = 2 * HAND_ACTIONS + 1  # right hand, left hand, sustain (RoboPianist's order).

@@ -33,12 +33,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pandora_data import schema
 from pandora_data.music.goals import current_goal, note_steps
 from pandora_data.music.midi import MidiSong
 from pandora_data.piano import LOWEST_PITCH, NUM_KEYS, geometry
 from pandora_data.schema import CONTROL_TIMESTEP_S, NUM_FINGERS
 
-FINGERS_PER_HAND = 5
+FINGERS_PER_HAND = schema.FINGERS_PER_HAND
 RIGHT, LEFT = 0, 1
 THUMB = 0
 # -- robot hand geometry (the planner plans for RoboPianist's Shadow Hands, not a human hand) -----

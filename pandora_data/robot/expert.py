@@ -68,9 +68,10 @@ class ClosedLoopExpert:
 
     Before step k it (a) re-plans the forearm commands from the measured slide positions and
     velocities (:func:`pandora_data.robot.servo.mpc_command`; fingers dragging on keys and the
-    wrist's reaction push the slides off the open-loop plan), (b) adds ``joint_kp`` times the
-    last step's tracking error to the other actuators (a stiffer servo: the abduction servos are
-    weak, and a finger brushing a key is deflected by it), and (c) re-solves the IK of step k's
+    wrist's reaction push the slides off the open-loop plan), (b) adds ``joint_kp`` (the wrist:
+    ``wrist_kp``) times the last step's tracking error to the other actuators (a stiffer servo:
+    the abduction servos are weak, a finger brushing a key is deflected by it, and the keys under
+    the fingers push the wrist back up), and (c) re-solves the IK of step k's
     targets when the last step showed trouble: a finger touching a key it must not play is
     lifted (or, when it presses a neighbour, pushed toward its own key), a finger about to press
     while not over its key (predicted from its velocity) waits above the keys, a finger whose key
@@ -96,7 +97,11 @@ class ClosedLoopExpert:
         self.cmap = cmap
         n = len(targets)
         self.want = q_plan @ self.mat.T
-        self.joint_kp = params["joint_kp"]
+        # Per hand actuator, the gain on its last tracking error: the wrist's own (see
+        # ``retarget.wrist_kp``), the others' ``joint_kp``.
+        leaves = [n.rsplit("/", 1)[-1] for hand in ik.scene.actuator_names for n in hand]
+        self.kp = np.array([params["wrist_kp"] if "_A_WRJ" in n else params["joint_kp"]
+                            for n in leaves])
         self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
         self.resolves = 0
         self.gated = 0
@@ -169,10 +174,11 @@ class ClosedLoopExpert:
         if self.arm_terms is not None:
             vel = view.velocities()
             st["arm"] = np.stack([lengths[FOREARM_ACTIONS], vel[FOREARM_ACTIONS]])
-        if self.joint_kp > 0:
+        if self.kp.any():
             # Stiffer finger and wrist servos: the next command adds the tracking error of this
-            # step (fingers brushing keys and each other, the weak abduction servos).
-            corr = self.joint_kp * (self.want[k] - lengths)
+            # step (fingers brushing keys and each other, the weak abduction servos, the keys
+            # pushing the wrist back up while the thumb presses).
+            corr = self.kp * (self.want[k] - lengths)
             corr[FOREARM_ACTIONS] = 0.0
             st["joint_corr"] = corr
         n = len(self.goal)

@@ -28,11 +28,12 @@ import mink
 import mujoco
 import numpy as np
 
+from pandora_data import schema
 from pandora_data.piano import geometry
 from pandora_data.robot.scene import COUPLED_JOINTS, HAND_PREFIXES, HandsScene, hands_scene
 
 NUM_FINGERS = 10
-FINGERS_PER_HAND = 5
+FINGERS_PER_HAND = schema.FINGERS_PER_HAND
 _SOLVER = "daqp"
 _DT_S = 0.05  # one control step (schema.CONTROL_TIMESTEP_S); velocity limits act per step
 _DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
@@ -117,8 +118,8 @@ def robot_targets(
     if playing.any():
         depth = np.broadcast_to(np.asarray(press_depth_m, dtype=np.float64), (t, NUM_FINGERS))
         k = keys[playing]
-        press = np.stack([g.press_point(int(i)) for i in range(len(g.top_z))])
-        tips[playing] = press[k]
+        thumb = (np.nonzero(playing)[1] % FINGERS_PER_HAND == 0).astype(int)
+        tips[playing] = g.press_points()[thumb, k]
         tips[playing, 2] = g.top_z[k] - depth[playing]
     return tips
 

@@ -27,7 +27,8 @@ Two actions per step:
   During the replay (:class:`~pandora_data.robot.expert.ClosedLoopExpert`, RoboPianist ``replay``'s
   controller hook) each step
   re-plans the forearm commands from the measured slide state (receding horizon), adds
-  ``retarget.joint_kp`` times the last step's tracking error to the other actuators' commands,
+  ``retarget.joint_kp`` (the wrist: ``retarget.wrist_kp``) times the last step's tracking error
+  to the other actuators' commands,
   holds a finger above the keys while it is not yet over the key it must press
   (``retarget.gate_mm``), and re-solves the IK of the step when the physics showed a finger
   touching a key it must not play (lift it, or nudge a pressing finger off its neighbour) or a
@@ -67,11 +68,19 @@ _GATE_MM = 11.0  # with the lookahead: 8 and 14 mm scored 0.79-0.81 against 0.83
 # Nocturne onset F1 before the lookahead: 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0); with
 # it 0.2 and 0.5 scored 0.79-0.81 against 0.838.
 _JOINT_KP = 0.3
+# The wrist's gain on its tracking error. Its servo is weak (kp 8 N m/rad): while the thumb presses,
+# the keys under the other fingers hold the hand up and the wrist stays ~0.1 rad short of the
+# flexion the thumb needs. Nocturne (mean over three press depths): 0.839 at 0.3, 0.865 at 0.8
+# (one run at 1.5: 0.830).
+_WRIST_KP = 0.8
 _SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
 _SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
 _TRANSPORT_SPEED = 0.6  # m/s of forearm travel the press schedule leaves time for
 _JUMP_M = 0.06  # a hand's onset this far (y, centroids) from the keys it holds is a leap
-_MIN_HOLD_STEPS = 2
+# A hold cut for a leap keeps its key this long at least. Nocturne, onset F1 averaged over press
+# depths 9.7/10/10.3 mm: 0.818 (2 steps), 0.852 (3), 0.865 (4), 0.834 (5). The shortest presses
+# were the thumb's: the weak wrist servo had two steps to flex it down onto the key.
+_MIN_HOLD_STEPS = 4
 _MAX_RELEASE_STEPS = 20  # look this far back for a hold that delays a leap
 _APPROACH_STEPS = 3  # a finger hovers over its key this many steps before pressing it
 _APPROACH_M = 0.02  # ... this far above the key top
@@ -114,6 +123,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "gate_mm": float(ctx.opt("retarget.gate_mm", _GATE_MM)),
         "forearm_mpc": bool(ctx.opt("retarget.forearm_mpc", True)),
         "joint_kp": float(ctx.opt("retarget.joint_kp", _JOINT_KP)),
+        "wrist_kp": float(ctx.opt("retarget.wrist_kp", _WRIST_KP)),
         "lookahead": bool(ctx.opt("retarget.lookahead", True)),
     }
 
@@ -272,7 +282,7 @@ def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
     gap = hover & (prev >= 0) & (prev == nxt)
     for t, f in np.argwhere(gap):
         k = prev[t, f]
-        targets[t, f] = g.press_point(int(k))
+        targets[t, f] = g.press_point(int(k), thumb=f % schema.FINGERS_PER_HAND == 0)
         targets[t, f, 2] = g.top_z[k] + _RELEASE_M
     _shape_ahead(targets, led, base)
     guided = _approach_and_lift(targets, led, g)
@@ -314,9 +324,10 @@ def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
     """
     n = len(led)
     guided = np.zeros(led.shape, dtype=bool)
-    press = np.stack([g.press_point(int(i)) for i in range(len(g.top_z))])
+    points = g.press_points()
     for t, f in np.argwhere(press_starts(led)):
         k = led[t, f]
+        press = points[int(f % schema.FINGERS_PER_HAND == 0)]
         for s in range(t - 1, max(t - 1 - _APPROACH_STEPS, -1), -1):
             if led[s, f] >= 0 or guided[s, f]:
                 break
@@ -326,6 +337,7 @@ def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
             guided[s, f] = True
     for t, f in np.argwhere((led >= 0) & (step_after(led) < 0)):
         k = led[t, f]
+        press = points[int(f % schema.FINGERS_PER_HAND == 0)]
         for s in range(t + 1, min(t + 1 + _LIFT_STEPS, n)):
             if led[s, f] >= 0 or guided[s, f]:
                 break
