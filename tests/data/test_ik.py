@@ -186,3 +186,24 @@ def test_thumbs_stay_on_their_side():
     right = min(data.xpos[b][1] for b in ik._hands[0]["side_bodies"])
     left = max(data.xpos[b][1] for b in ik._hands[1]["side_bodies"])
     assert right - left >= 2 * 0.012 - 2e-3
+
+
+def test_thumbs_press_nearer_the_key_front():
+    """A thumb's press point lies on the key, between the fingers' press point and the front."""
+    g = geometry()
+    for k in (pitch_to_key(60), pitch_to_key(61), pitch_to_key(67)):
+        finger, thumb = g.press_point(k), g.press_point(k, thumb=True)
+        assert finger[0] < thumb[0] < g.front_x[k]
+        np.testing.assert_allclose(thumb[1:], finger[1:])
+        np.testing.assert_allclose(g.press_points()[:, k], [finger, thumb])
+
+
+def test_robot_targets_put_thumbs_on_their_press_point():
+    g = geometry()
+    k = pitch_to_key(64)
+    kof = np.full((1, 10), -1)
+    kof[0, [0, 1, 5]] = k
+    out = robot_targets(np.zeros((1, 10, 3)), kof, press_depth_m=0.01)
+    for f in (0, 5):
+        np.testing.assert_allclose(out[0, f, :2], g.press_point(k, thumb=True)[:2])
+    np.testing.assert_allclose(out[0, 1, :2], g.press_point(k)[:2])
