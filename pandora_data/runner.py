@@ -56,6 +56,13 @@ class StageContext:
     def opt(self, key: str, default: Any = None) -> Any:
         return self.options.get(key, default)
 
+    def flag(self, key: str, default: bool) -> bool:
+        """Option ``key`` as a bool: options may arrive as strings ("false", "0", "no", "off")."""
+        v = self.options.get(key, default)
+        if isinstance(v, str):
+            return v.strip().lower() in ("1", "true", "yes", "on")
+        return bool(v)
+
 
 @dataclass(frozen=True)
 class StageSpec:

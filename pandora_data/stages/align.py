@@ -56,13 +56,6 @@ _OCTAVE_GAIN = 1.5  # an octave shift must explain this many times more fingerti
 _DEFAULT_LEAD_IN_S = 0.5
 
 
-def _flag(v: Any) -> bool:
-    """Option value as a bool (CLI options may arrive as strings)."""
-    if isinstance(v, str):
-        return v.strip().lower() in ("1", "true", "yes", "on")
-    return bool(v)
-
-
 def _inputs(ctx: StageContext) -> dict[str, Path | None]:
     wd = ctx.wd
     has_video = not ctx.song.midi_only
@@ -78,10 +71,10 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "offset_s": ctx.song.offset_s, "transpose": ctx.song.transpose,
         "dt": ctx.opt("align.dt", CONTROL_TIMESTEP_S),
         "audio_reference": ctx.opt("align.audio_reference", "synth"),
-        "drift": _flag(ctx.opt("align.drift", False)),
+        "drift": ctx.flag("align.drift", False),
         "max_offset_s": ctx.opt("align.max_offset_s"),
         "fix_octaves": str(ctx.opt("align.fix_octaves", "auto")),
-        "octave_search": _flag(ctx.opt("align.octave_search", True)),
+        "octave_search": ctx.flag("align.octave_search", True),
         "lead_in_s": _lead_in(ctx),
     }
 
@@ -257,7 +250,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     warnings: list[str] = []
     auto_shift, covers = 0, {}
     if (tips is not None and song_rec.transpose == 0 and song_rec.offset_s is None
-            and _flag(ctx.opt("align.octave_search", True))):
+            and ctx.flag("align.octave_search", True)):
         song, auto_shift, covers = octave_search(ctx, song, tips)
         if auto_shift:
             warnings.append(f"the MIDI matches the fingertips {auto_shift:+d} octave(s) away; "
@@ -292,7 +285,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
                 warnings.append(f"audio and visual offsets disagree by {dis:.3f} s "
                                 f"(audio {est['audio']['offset_s']:.3f} s, "
                                 f"visual {est['visual']['offset_s']:.3f} s); using {method}")
-        if _flag(ctx.opt("align.drift", False)) and audio is not None and method != "manual":
+        if ctx.flag("align.drift", False) and audio is not None and method != "manual":
             drift, offset0, n_drift = fit_drift(song, audio, offset,
                                              str(ctx.opt("align.audio_reference", "synth")))
             if drift != 0.0:

@@ -583,8 +583,7 @@ def _options(ctx: StageContext) -> dict[str, Any]:
         "stride": stride,
         "batch": int(ctx.opt("depth.batch", depth_backends.DEFAULT_BATCH)),
         "device": str(ctx.opt("depth.device", "auto")),
-        "calibrate_heights": str(ctx.opt("depth.calibrate_heights", True)).lower()
-        not in ("false", "0", "no", "off"),
+        "calibrate_heights": ctx.flag("depth.calibrate_heights", True),
     }
 
 

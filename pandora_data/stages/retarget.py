@@ -121,10 +121,10 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "transport_speed": float(ctx.opt("retarget.transport_speed", _TRANSPORT_SPEED)),
         "drop_mm": float(ctx.opt("retarget.drop_mm", _DROP_MM)),
         "gate_mm": float(ctx.opt("retarget.gate_mm", _GATE_MM)),
-        "forearm_mpc": bool(ctx.opt("retarget.forearm_mpc", True)),
+        "forearm_mpc": ctx.flag("retarget.forearm_mpc", True),
         "joint_kp": float(ctx.opt("retarget.joint_kp", _JOINT_KP)),
         "wrist_kp": float(ctx.opt("retarget.wrist_kp", _WRIST_KP)),
-        "lookahead": bool(ctx.opt("retarget.lookahead", True)),
+        "lookahead": ctx.flag("retarget.lookahead", True),
     }
 
 

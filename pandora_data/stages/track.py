@@ -309,7 +309,7 @@ def hands_columns(raw: RawDetections, res: TrackResult) -> dict[str, np.ndarray]
 # -- the stage ----------------------------------------------------------------------------------
 
 def _smoothing(ctx: StageContext) -> vhands.OneEuroParams | None:
-    if not bool(ctx.opt("track.smooth", True)):
+    if not ctx.flag("track.smooth", True):
         return None
     return vhands.OneEuroParams(
         min_cutoff=float(ctx.opt("track.min_cutoff", vhands.DEFAULT_MIN_CUTOFF_HZ)),
@@ -336,7 +336,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
     return {
         "max_gap_frames": int(ctx.opt("track.max_gap_frames", DEFAULT_MAX_GAP_FRAMES)),
         "smooth": sm.as_dict() if sm else None,
-        "palm_facing_camera": bool(ctx.opt("track.palm_facing_camera", False)),
+        "palm_facing_camera": ctx.flag("track.palm_facing_camera", False),
         "min_confidence": float(ctx.opt("track.min_confidence", DEFAULT_MIN_CONFIDENCE)),
         "jobs": int(ctx.opt("track.jobs", 1)),  # segment starts reset MediaPipe's tracking
         "num_hands": NUM_HANDS,

@@ -107,3 +107,12 @@ def test_stage_order_and_unknown_stage() -> None:
     assert runner.stages_through("depth") == ["fetch", "track", "calibrate", "depth"]
     with pytest.raises(ValueError):
         runner.stages_through("nope")
+
+
+def test_flag_options_accept_strings_and_bools(tmp_path: Path) -> None:
+    song = _song(tmp_path, "a")
+    opts = {"s.off": "false", "s.no": " No ", "s.on": "ON", "s.one": "1", "s.b": False}
+    ctx = StageContext(song=song, wd=SongDir.of(tmp_path, "a"), options=opts)
+    assert [ctx.flag(k, True) for k in ("s.off", "s.no", "s.b")] == [False, False, False]
+    assert ctx.flag("s.on", False) and ctx.flag("s.one", False)
+    assert ctx.flag("s.missing", True) and not ctx.flag("s.missing", False)
