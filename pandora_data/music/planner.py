@@ -33,13 +33,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pandora_data import schema
 from pandora_data.music.goals import current_goal, note_steps
 from pandora_data.music.midi import MidiSong
-from pandora_data.piano import LOWEST_PITCH, NUM_KEYS, geometry
-from pandora_data.schema import CONTROL_TIMESTEP_S, NUM_FINGERS
+from pandora_data.piano import LOWEST_PITCH, geometry
+from pandora_data.schema import CONTROL_TIMESTEP_S, FINGERS_PER_HAND, NUM_FINGERS
 
-FINGERS_PER_HAND = schema.FINGERS_PER_HAND
 RIGHT, LEFT = 0, 1
 THUMB = 0
 # -- robot hand geometry (the planner plans for RoboPianist's Shadow Hands, not a human hand) -----
@@ -492,7 +490,7 @@ def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int
     """Fingertip targets for a fingering: (fingertips (T,10,3), fingering (T,10), key (T,10))."""
     g = geometry()
     keys = song.pitch - LOWEST_PITCH
-    press = np.array([g.press_point(k) for k in range(NUM_KEYS)])
+    press = g.press_points()[0]
     zh = hover_z()
     tips = np.zeros((n_steps, NUM_FINGERS, 3))
     fingering = np.zeros((n_steps, NUM_FINGERS), dtype=np.float32)

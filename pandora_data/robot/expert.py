@@ -99,9 +99,8 @@ class ClosedLoopExpert:
         self.want = q_plan @ self.mat.T
         # Per hand actuator, the gain on its last tracking error: the wrist's own (see
         # ``retarget.wrist_kp``), the others' ``joint_kp``.
-        leaves = [n.rsplit("/", 1)[-1] for hand in ik.scene.actuator_names for n in hand]
-        self.kp = np.array([params["wrist_kp"] if "_A_WRJ" in n else params["joint_kp"]
-                            for n in leaves])
+        self.kp = np.array([params["wrist_kp"] if "_A_WRJ" in name else params["joint_kp"]
+                            for hand in ik.scene.actuator_names for name in hand])
         self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
         self.resolves = 0
         self.gated = 0

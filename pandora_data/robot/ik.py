@@ -28,12 +28,10 @@ import mink
 import mujoco
 import numpy as np
 
-from pandora_data import schema
 from pandora_data.piano import geometry
 from pandora_data.robot.scene import COUPLED_JOINTS, HAND_PREFIXES, HandsScene, hands_scene
+from pandora_data.schema import FINGERS_PER_HAND, NUM_FINGERS
 
-NUM_FINGERS = 10
-FINGERS_PER_HAND = schema.FINGERS_PER_HAND
 _SOLVER = "daqp"
 _DT_S = 0.05  # one control step (schema.CONTROL_TIMESTEP_S); velocity limits act per step
 _DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge

@@ -349,7 +349,7 @@ def _approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
 
 def servo_forearm(q_ik: np.ndarray, led: np.ndarray, guided: np.ndarray | None,
                   tx_ty_qpos: list[np.ndarray], servos, lo: np.ndarray, hi: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Forearm commands planned against the servos' dynamics (:mod:`pandora_data.robot.servo`).
 
     Where a hand presses, holds or approaches a key (``guided`` steps), its forearm must be where
@@ -367,7 +367,9 @@ def servo_forearm(q_ik: np.ndarray, led: np.ndarray, guided: np.ndarray | None,
 
     Returns:
         ((T, nq) NaN except the predicted forearm positions, to hold in the IK;
-         (T, 4) commands in RoboPianist's forearm action order (right tx, ty, left tx, ty)).
+         (T, 4) commands in RoboPianist's forearm action order (right tx, ty, left tx, ty);
+         (3, T, 4) the plan's target, position weight and velocity weight per step and action,
+         which the expert's forearm MPC re-solves over its horizon).
     """
     from pandora_data.robot.servo import plan_commands
 
