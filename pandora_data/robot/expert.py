@@ -75,8 +75,8 @@ class ClosedLoopExpert:
     targets when the last step showed trouble: a finger touching a key it must not play is
     lifted (or, when it presses a neighbour, pushed toward its own key), a finger about to press
     while not over its key (predicted from its velocity) waits above the keys, a finger whose key
-    is late going down is pressed deeper. After each step it records those events so the next
-    pass can act on them earlier.
+    is late going down is pressed deeper. It records each step's tracking error
+    (``tracking_error``), from which the next pass learns a feed-forward (``feedforward``).
 
     With ``retarget.lookahead`` on, the step before each press it also plays the next
     ``_LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
@@ -86,7 +86,7 @@ class ClosedLoopExpert:
     """
 
     def __init__(self, ik, targets, led, goal, q_plan, cmap, params, plan_actions,
-                 clear=None, arm=None):
+                 clear=None, arm=None, feedforward=None):
         from pandora_data.robot.action import _action_map
 
         self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
@@ -101,7 +101,12 @@ class ClosedLoopExpert:
         # ``retarget.wrist_kp``), the others' ``joint_kp``.
         self.kp = np.array([params["wrist_kp"] if "_A_WRJ" in name else params["joint_kp"]
                             for hand in ik.scene.actuator_names for name in hand])
-        self.touch_log: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+        # Learnt between passes (:func:`pandora_data.stages.retarget.learn_feedforward`), added
+        # to each step's hand-actuator commands.
+        self.feedforward = (np.zeros((n, schema.ACTION_DIM - 1)) if feedforward is None
+                            else np.asarray(feedforward, dtype=np.float64))
+        # Planned minus measured actuator length after each step of the episode (rad or m).
+        self.tracking_error = np.zeros((n, schema.ACTION_DIM - 1))
         self.resolves = 0
         self.gated = 0
         self.chosen = 0
@@ -140,7 +145,7 @@ class ClosedLoopExpert:
     def _act(self, k: int, a: np.ndarray) -> np.ndarray:
         st = self.state
         a = np.array(a, dtype=np.float64)
-        a[:schema.ACTION_DIM - 1] += st["joint_corr"]
+        a[:schema.ACTION_DIM - 1] += st["joint_corr"] + self.feedforward[k]
         if self.arm_terms is not None and st["arm"] is not None:
             from pandora_data.robot.servo import mpc_command
 
@@ -173,19 +178,20 @@ class ClosedLoopExpert:
         if self.arm_terms is not None:
             vel = view.velocities()
             st["arm"] = np.stack([lengths[FOREARM_ACTIONS], vel[FOREARM_ACTIONS]])
+        error = self.want[k] - lengths
+        if record:
+            self.tracking_error[k] = error
         if self.kp.any():
             # Stiffer finger and wrist servos: the next command adds the tracking error of this
             # step (fingers brushing keys and each other, the weak abduction servos, the keys
             # pushing the wrist back up while the thumb presses).
-            corr = self.kp * (self.want[k] - lengths)
+            corr = self.kp * error
             corr[FOREARM_ACTIONS] = 0.0
             st["joint_corr"] = corr
         n = len(self.goal)
         nxt = min(k + 1, n - 1)
         allowed = self.goal[k] | self.goal[nxt]
         touches = self.cmap.touches(view)
-        if record:
-            self.touch_log[k] = touches
         lift = np.zeros(schema.NUM_FINGERS)
         shift = np.zeros(schema.NUM_FINGERS)
         g = geometry()

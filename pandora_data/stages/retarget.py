@@ -34,10 +34,12 @@ Two actions per step:
   touching a key it must not play (lift it, or nudge a pressing finger off its neighbour) or a
   key late going down (press deeper). Before each press (``retarget.lookahead``) it plays the
   next steps on a copy of the physics with a few corrections and keeps the best one
-  (its ``_decide``). Between optional ``retarget.correction_passes`` (default none),
-  missed onsets are pressed deeper and earlier and the fingers that struck wrong keys (known from
-  the contacts) are lifted there. The best pass by note-onset F1 is kept; replaying its
-  ``action`` open loop reproduces its key states.
+  (its ``_decide``). The replay is repeated ``retarget.correction_passes`` more times with
+  iterative learning control (:func:`learn_feedforward`): each pass adds
+  ``retarget.ilc_gain`` times the joint tracking errors of the pass before to the hand
+  actuators' commands, where the hand plays, so the weak servos (the thumb base's kp is 0.4, the
+  wrist's 8) are led by what they missed last time. The best pass by note-onset F1 is kept;
+  replaying its ``action`` open loop reproduces its key states.
 """
 
 from __future__ import annotations
@@ -57,9 +59,14 @@ from pandora_data.runner import StageContext, StageSpec
 
 _DEFAULT_PRESS_DEPTH_M = 0.01
 _DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
-# Nocturne onset F1 by pass, with the lookahead: 0.838, 0.774 (and 0.549, 0.531 without it); a
-# pass costs a full closed-loop replay. Songs where learning between passes helps can ask for it.
-_DEFAULT_PASSES = 0
+# A pass costs a closed-loop replay (~20 s on nocturne, 2-core sandbox). Nocturne, onset F1 of the
+# kept pass averaged over press depths 9.7/10/10.3 mm: 0.865 (no pass after the first), 0.904
+# (4 more), 0.905 (7 more: the passes after the fourth only add noise).
+_DEFAULT_PASSES = 4
+# Learning gain on the last pass's tracking errors. Nocturne (as above, 4 passes): 0.888 with the
+# errors of every step (not only where the hand plays), 0.896 at 0.8, 0.882 with the errors one
+# step ahead (a phase lead: it diverges).
+_ILC_GAIN = 0.5
 _DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm meshes are ~15 cm wide: closer, they collide
 _DEFAULT_HOVER_WEIGHT = 0.2
 # A finger this far (y) from its key when it should come down waits above it. Nocturne onset F1:
@@ -89,12 +96,6 @@ _DROP_MM = 8.0  # a press whose IK error stays above this is dropped (see _drop_
 _DROP_CHECK_STEPS = 3  # nocturne: 16 presses dropped with 2 (onset F1 0.724), 10 with 3 (0.731)
 _HAND_OVER_REACH_M = 0.12  # thumb to the hand's furthest key when it takes the other's note
 _DEFAULT_LEAD_STEPS = 1
-_DEEPER_M = 0.004  # per pass, extra depth for a finger that missed its note
-_MAX_EXTRA_DEPTH_M = 0.008
-_MAX_LEAD = 2
-_LIFT_M = 0.015  # per pass, extra height for a finger that pressed a wrong key
-_LIFT_BEFORE_STEPS = 2  # ... starting this many steps before the wrong press
-_SHIFT_M = 0.003  # per pass, y nudge of a pressing finger off a neighbouring key
 _RELEASE_M = 0.006  # above the key top between two strikes of the same key
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 EXTRA_NAME = "retarget_extra.parquet"
@@ -114,6 +115,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
         "press_depth_m": float(ctx.opt("retarget.press_depth_m", _DEFAULT_PRESS_DEPTH_M)),
         "clearance_m": float(ctx.opt("retarget.clearance_m", _DEFAULT_CLEARANCE_M)),
         "correction_passes": int(ctx.opt("retarget.correction_passes", _DEFAULT_PASSES)),
+        "ilc_gain": float(ctx.opt("retarget.ilc_gain", _ILC_GAIN)),
         "hand_scale": float(ctx.opt("retarget.hand_scale", 1.0)),
         "lead_steps": int(ctx.opt("retarget.lead_steps", _DEFAULT_LEAD_STEPS)),
         "min_hand_gap_m": float(ctx.opt("retarget.min_hand_gap_m", _DEFAULT_MIN_HAND_GAP_M)),
@@ -243,37 +245,22 @@ class _Retargeter:
         return rep
 
 
-def _expert_targets(ik_mod, fingertips, kof, depth, lift, lead, shift, params):
-    """Robot targets for the corrected expert: led press schedule, releases, per-note leads.
+def _expert_targets(ik_mod, fingertips, kof, depth, params):
+    """Robot targets for the corrected expert: led press schedule, releases, approaches.
 
     Args:
         depth: (T, 10) press depth below the key top per step and finger (m).
-        lift: (T, 10) extra height for a hovering finger (m), learnt from wrong presses.
-        lead: (T, 10) extra steps of lead for the press that starts at that step.
-        shift: (T, 10) y offset of a pressing finger (m), away from a neighbour it brushed.
 
     Returns:
-        (targets (T, 10, 3), led key_of_finger (T, 10)).
+        (targets (T, 10, 3), led key_of_finger (T, 10), guided (T, 10) bool: the approach and
+        lift steps of :func:`_approach_and_lift`).
     """
     base = params["lead_steps"]
-    led = _led(kof, base)
-    depth = _led_values(depth, base)
-    # Notes that still came late get their press started earlier, one step per miss.
-    for t, f in np.argwhere(lead > 0):
-        key = kof[t, f]
-        for d in range(base + 1, base + int(lead[t, f]) + 1):
-            s = t - d
-            if s < 0 or led[s, f] >= 0 or (s > 0 and led[s - 1, f] == key):
-                break
-            led[s, f] = key
-            depth[s, f] = depth[s + 1, f]
-    led = release_for_jumps(led, params["transport_speed"])
-    targets = ik_mod.robot_targets(fingertips, led, press_depth_m=depth,
+    led = release_for_jumps(_led(kof, base), params["transport_speed"])
+    targets = ik_mod.robot_targets(fingertips, led, press_depth_m=_led_values(depth, base),
                                    clearance_m=params["clearance_m"],
                                    hand_scale=params["hand_scale"])
     hover = led < 0
-    targets[..., 2] += np.where(hover, lift, 0.0)
-    targets[..., 1] += np.where(hover, 0.0, shift)
     # A re-struck key: in the one-step gap lift just off the key instead of flying to hover.
     from pandora_data.piano import geometry
 
@@ -471,9 +458,7 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
     limit = params["drop_mm"] * 1e-3
     if limit <= 0:
         return kof, []
-    targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth.copy(),
-                                           np.zeros(kof.shape), np.zeros(kof.shape, np.int64),
-                                           np.zeros(kof.shape), params)
+    targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth, params)
     clear = led < 0
     t0 = time.perf_counter()
     res = rt.ik.solve_trajectory(targets, clear=clear,
@@ -568,48 +553,53 @@ def _led_values(values: np.ndarray, lead: int) -> np.ndarray:
     return out
 
 
-def _learn(depth, lift, lead, shift, kof, rep, goal, touch_log) -> tuple[int, int]:
-    """Pass-to-pass corrections from one closed-loop replay; returns (missed, wrong) onsets."""
-    from pandora_data.metrics import _onsets
-    from pandora_data.piano import geometry
+def learn_feedforward(feedforward: np.ndarray, error: np.ndarray, led: np.ndarray,
+                      guided: np.ndarray, gain: float) -> np.ndarray:
+    """One iteration of learning control on the hand actuators' commands.
 
-    g = geometry()
+    The next pass commands what this pass's did plus ``gain`` times what the servos then missed
+    (planned minus measured actuator length after each step): a servo too weak for its load (a
+    thumb base with kp 0.4 held back by a key, a wrist pushed up by the keys under the other
+    fingers) is asked for more where it fell short last time. Only the steps where the hand
+    presses, approaches or leaves a key learn: elsewhere its tracking does not matter, and
+    changing it only perturbs the passes. The forearms are left to their MPC, which re-plans from
+    the measured slides anyway.
+
+    Args:
+        feedforward: (T, 44) the feed-forward this pass was played with.
+        error: (T, 44) its tracking errors (:attr:`ClosedLoopExpert.tracking_error`).
+        led: (T, 10) the led press schedule (-1 none).
+        guided: (T, 10) bool, approach and lift steps.
+        gain: learning gain (0 keeps the feed-forward as it is).
+
+    Returns:
+        (T, 44) the next pass's feed-forward.
+    """
+    step = gain * np.asarray(error, dtype=np.float64)
+    step[:, FOREARM_ACTIONS] = 0.0
+    busy = (led >= 0) | guided
+    hand_actions = schema.HAND_ACTIONS
+    for h in range(2):
+        fingers = slice(h * schema.FINGERS_PER_HAND, (h + 1) * schema.FINGERS_PER_HAND)
+        step[~busy[:, fingers].any(axis=1), h * hand_actions:(h + 1) * hand_actions] = 0.0
+    return feedforward + step
+
+
+def _onset_errors(rep, goal: np.ndarray) -> tuple[int, int]:
+    """(missed, wrong) onsets of a replay, as the note-onset F1 counts them."""
+    from pandora_data.metrics import _onsets
+
     true = goal[:, :schema.NUM_KEYS] > 0.5
     pred = rep.key_states
     n = len(pred)
-    ons = _onsets(pred)
+    played = _onsets(pred)
     key_down = np.zeros_like(pred)
-    key_down[ons[:, 0], ons[:, 1]] = True
-    missed = 0
-    for t, k in _onsets(true):
-        lo, hi = max(t - ONSET_TOLERANCE_STEPS, 0), min(t + ONSET_TOLERANCE_STEPS + 1, n)
-        if key_down[lo:hi, k].any():
-            continue
-        missed += 1
-        end = t
-        while end < n and true[end, k]:
-            end += 1
-        for f in np.nonzero(kof[t] == k)[0]:
-            depth[t:end, f] = np.minimum(depth[t:end, f] + _DEEPER_M,
-                                         depth[t:end, f].min() + _MAX_EXTRA_DEPTH_M)
-            lead[t, f] = min(lead[t, f] + 1, _MAX_LEAD)
-    wrong = 0
-    for t, k in ons:
-        if true[max(t - 1, 0):t + 2, k].any():
-            continue
-        wrong += 1
-        fingers = {f for s in range(max(t - 1, 0), t + 1) for kk, f in touch_log[s] if kk == k}
-        if not fingers:  # no recorded touch (pressed through another key): nearest fingertip
-            d = np.linalg.norm(rep.fingertips[t, :, :2] - g.center[k, :2], axis=1)
-            fingers = {int(np.argmin(d))}
-        for f in fingers:
-            lo = max(t - _LIFT_BEFORE_STEPS, 0)
-            mine = kof[t, f]
-            if mine >= 0 and mine != k:
-                shift[lo:t + 1, f] += _SHIFT_M * np.sign(g.center[mine, 1] - g.center[k, 1])
-            elif mine < 0:
-                lift[lo:t + 1, f] += _LIFT_M
-    return missed, wrong
+    key_down[played[:, 0], played[:, 1]] = True
+    tol = ONSET_TOLERANCE_STEPS
+    missed = sum(not key_down[max(t - tol, 0):min(t + tol + 1, n), k].any()
+                 for t, k in _onsets(true))
+    wrong = sum(not true[max(t - tol, 0):t + tol + 1, k].any() for t, k in played)
+    return int(missed), int(wrong)
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
@@ -651,42 +641,42 @@ def run(ctx: StageContext) -> dict[str, Any]:
         if handed_over or rolled:  # check the new presses (and the rest) once more
             kof, again = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
             dropped += len(again)
-    lift = np.zeros(kof.shape)
-    shift = np.zeros(kof.shape)
-    lead = np.zeros(kof.shape, dtype=np.int64)
     from pandora_data.robot.expert import ClosedLoopExpert, ContactMap
 
+    targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth, params)
+    # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
+    # neglected fingers then hit neighbouring keys).
+    clear = led < 0
+    # Presses first: hovering fingers only need to stay clear of the keys (a hard IK
+    # constraint), so their human positions are a weak preference.
+    weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
+    act, res, arm = rt.actions(targets, sustain, "retarget expert IK", clear=clear,
+                               weights=weights, plan_forearm_for=led, guided=guided)
+    if not params["forearm_mpc"]:
+        arm = None
     cmap = ContactMap(rt.env)
+    feedforward = np.zeros((n, schema.ACTION_DIM - 1))
     best = None
     history = []
     for p in range(params["correction_passes"] + 1):
-        targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth.copy(), lift, lead,
-                                               shift, params)
-        # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
-        # neglected fingers then hit neighbouring keys).
-        clear = led < 0
-        # Presses first: hovering fingers only need to stay clear of the keys (a hard IK
-        # constraint), so their human positions are a weak preference.
-        weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
-        act, res, arm = rt.actions(targets, sustain, f"retarget expert pass {p}", clear=clear,
-                                   weights=weights, plan_forearm_for=led, guided=guided)
-        if not params["forearm_mpc"]:
-            arm = None
-        expert = ClosedLoopExpert(rt.ik, targets, led, goal, res.qpos, cmap, params, act, clear, arm)
+        expert = ClosedLoopExpert(rt.ik, targets, led, goal, res.qpos, cmap, params, act, clear,
+                                  arm, feedforward=feedforward)
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0
-        missed, wrong = _learn(depth, lift, lead, shift, kof, rep, goal, expert.touch_log)
+        missed, wrong = _onset_errors(rep, goal)
         history.append({**_prf4(rep.metrics), "missed": missed, "wrong": wrong,
                         "online_resolves": expert.resolves, "gated": expert.gated,
                         "lookahead_corrections": expert.chosen})
         ctx.log(f"retarget pass {p}: onset F1 {rep.metrics['onset_f1']:.3f}, "
                 f"F1 {rep.metrics['f1']:.3f}, missed {missed}, wrong {wrong}")
-        if best is None or rep.metrics["onset_f1"] > best[2].metrics["onset_f1"]:
-            best = (rep.actions, res, rep, targets, p)
+        if best is None or rep.metrics["onset_f1"] > best[1].metrics["onset_f1"]:
+            best = (rep.actions, rep, p)
         if rep.metrics["onset_f1"] >= 1.0:
             break
-    act, res, rep, targets, best_pass = best
+        feedforward = learn_feedforward(feedforward, expert.tracking_error, led, guided,
+                                        params["ilc_gain"])
+    act, rep, best_pass = best
 
     human = np.where(np.isnan(fingertips), res.achieved, fingertips)  # episode has no NaN
     ep = schema.empty_episode(n)

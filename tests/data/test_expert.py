@@ -41,3 +41,57 @@ def test_contact_map_reports_a_pressed_key(tmp_path):
         touches += cmap.touches(MjView(env))
     assert touches, "curled fingers at the keys should touch some"
     assert all(0 <= k < 88 and 0 <= f < 5 for k, f in touches)  # right hand only
+
+
+def _wrist_sweep(scene, n: int) -> np.ndarray:
+    """(n, nq) hands-model plan: the right wrist swings (flexion 0..0.4 rad), the rest at rest."""
+    q = np.zeros((n, scene.model.nq))
+    wrist = scene.joint_qpos(next(j for j in scene.joint_names[0] if j.endswith("WRJ1")))
+    q[:, wrist] = 0.2 - 0.2 * np.cos(np.linspace(0.0, 4 * np.pi, n))
+    return q
+
+
+def test_learnt_feedforward_lowers_the_tracking_error_in_physics(tmp_path):
+    """Iterative learning: a pass played with the feed-forward learnt from the pass before
+    tracks the plan more closely where the hand plays, and leaves the idle hand alone."""
+    from pandora_data.robot.action import FOREARM_ACTIONS, qpos_to_action
+    from pandora_data.robot.env import replay
+    from pandora_data.robot.expert import ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+    from pandora_data.stages.retarget import learn_feedforward
+
+    midi = write_one_note_midi(tmp_path / "one.mid", seconds=1.5)
+    env = make_env(midi)
+    n = len(env.task._notes)
+    ik = HandsIK()
+    q_plan = _wrist_sweep(ik.scene, n)
+    act = qpos_to_action(q_plan)
+    targets = np.full((n, 10, 3), np.nan)
+    led = np.full((n, 10), -1)
+    guided = np.zeros((n, 10), dtype=bool)
+    guided[:, :5] = True  # the right hand "plays" throughout, the left is idle
+    params = {"joint_kp": 0.0, "wrist_kp": 0.0, "gate_mm": 0.0, "lookahead": False}
+    goal = np.zeros((n, 89), dtype=np.float32)
+    cmap = ContactMap(env)
+    ff = np.zeros((n, 44))
+    rms = []
+    for _ in range(3):
+        expert = ClosedLoopExpert(ik, targets, led, goal, q_plan, cmap, params, act,
+                                  feedforward=ff)
+        rep = replay(act, midi, env=env, controller=expert)
+        err = expert.tracking_error
+        rms.append(float(np.sqrt(np.mean(err[:, :20] ** 2))))
+        # The applied command is the plan plus the feed-forward (within the ctrlrange).
+        assert np.allclose(rep.actions[:, :44], np.clip(act[:, :44] + ff, *_ranges(ik.scene)),
+                           atol=1e-5)
+        ff = learn_feedforward(ff, err, led, guided, 0.5)
+        assert not ff[:, 22:].any() and not ff[:, FOREARM_ACTIONS].any()
+    assert rms[2] < rms[1] < rms[0]
+    assert rms[2] < 0.7 * rms[0]
+
+
+def _ranges(scene):
+    from pandora_data.robot.action import _action_map
+
+    _, lo, hi = _action_map(scene)
+    return lo, hi

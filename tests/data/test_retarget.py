@@ -169,3 +169,24 @@ def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
     assert np.allclose(targets[lo:8, 5:9, 1], -0.30)  # the other fingers go along
     assert np.allclose(targets[:lo, 5:9, 1], -0.05)
     assert np.allclose(targets[:, :5, 1], 0.0)  # the right hand is untouched
+
+
+def test_learn_feedforward_learns_only_where_the_hand_plays():
+    from pandora_data.robot.action import FOREARM_ACTIONS
+    from pandora_data.stages.retarget import learn_feedforward
+
+    n = 6
+    err = np.ones((n, 44))
+    led = np.full((n, 10), -1)
+    led[2:4, 1] = 40  # right index presses at steps 2-3
+    guided = np.zeros((n, 10), dtype=bool)
+    guided[1, 1] = True  # ... after approaching at step 1
+    guided[5, 7] = True  # left middle finger leaves a key at step 5
+    ff = learn_feedforward(np.zeros((n, 44)), err, led, guided, 0.5)
+    right = np.arange(22)
+    left = np.arange(22, 44)
+    assert np.allclose(ff[1:4][:, right[:20]], 0.5) and not ff[[0, 4, 5]][:, right].any()
+    assert np.allclose(ff[5, left[:20]], 0.5) and not ff[:5][:, left].any()
+    assert not ff[:, FOREARM_ACTIONS].any()  # the forearms are the MPC's
+    again = learn_feedforward(ff, -err, led, guided, 0.5)  # errors accumulate (and cancel)
+    assert not again.any()
