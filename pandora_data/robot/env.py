@@ -173,4 +173,5 @@ def episode_metrics(key_states: np.ndarray, goal: np.ndarray) -> dict:
     onset = onset_f1(key_states, goal)
     return {**prf, "onset_f1": onset["f1"], "onset_precision": onset["precision"],
             "onset_recall": onset["recall"], "onsets": onset["n_goal"],
-            "onsets_hit": onset["tp"]}
+            "onsets_hit": onset["tp"], "onsets_missed": onset["fn"],
+            "onsets_wrong": onset["fp"]}

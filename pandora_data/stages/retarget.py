@@ -585,23 +585,6 @@ def learn_feedforward(feedforward: np.ndarray, error: np.ndarray, led: np.ndarra
     return feedforward + step
 
 
-def _onset_errors(rep, goal: np.ndarray) -> tuple[int, int]:
-    """(missed, wrong) onsets of a replay, as the note-onset F1 counts them."""
-    from pandora_data.metrics import _onsets
-
-    true = goal[:, :schema.NUM_KEYS] > 0.5
-    pred = rep.key_states
-    n = len(pred)
-    played = _onsets(pred)
-    key_down = np.zeros_like(pred)
-    key_down[played[:, 0], played[:, 1]] = True
-    tol = ONSET_TOLERANCE_STEPS
-    missed = sum(not key_down[max(t - tol, 0):min(t + tol + 1, n), k].any()
-                 for t, k in _onsets(true))
-    wrong = sum(not true[max(t - tol, 0):t + tol + 1, k].any() for t, k in played)
-    return int(missed), int(wrong)
-
-
 def run(ctx: StageContext) -> dict[str, Any]:
     from pandora_data.robot import ik as ik_mod
 
@@ -664,7 +647,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         t0 = time.perf_counter()
         rep = rt.replay(act, controller=expert)
         rt.online_s += time.perf_counter() - t0
-        missed, wrong = _onset_errors(rep, goal)
+        missed, wrong = int(rep.metrics["onsets_missed"]), int(rep.metrics["onsets_wrong"])
         history.append({**_prf4(rep.metrics), "missed": missed, "wrong": wrong,
                         "online_resolves": expert.resolves, "gated": expert.gated,
                         "lookahead_corrections": expert.chosen})

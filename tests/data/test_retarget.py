@@ -51,6 +51,9 @@ def test_stage_writes_episode_and_report(song_dir):
     assert set(report["ik_error_mm"]) == {"median", "p95"}
     assert report["ik_error_mm"]["median"] < 2.0
     assert report["correction_passes"] <= 1
+    kept = report["passes"][report["best_pass"]]
+    assert kept["missed"] == report["onsets"] - report["onsets_hit"]
+    assert kept["onset_f1"] == report["replay"]["onset_f1"]
     assert report["presses_dropped"] >= 0
     # Pressing at depth on the key beats the raw surface-touching nominal, and plays the scale.
     assert report["replay"]["onset_f1"] >= 0.8
