@@ -196,12 +196,15 @@ class _Retargeter:
 
     def actions(self, targets: np.ndarray, sustain: np.ndarray, desc: str,
                 clear: np.ndarray | None = None, weights: np.ndarray | None = None,
-                plan_forearm_for: np.ndarray | None = None, guided: np.ndarray | None = None):
+                plan_forearm_for: np.ndarray | None = None, guided: np.ndarray | None = None,
+                free=None):
         """IK of ``targets`` and its RoboPianist actions.
 
         With ``plan_forearm_for`` (the led press schedule), the forearm commands are planned
         against the servos (:func:`servo_forearm`) and the IK is solved again with the forearms
         held where those commands will take them, the fingers and wrist making up the difference.
+        ``free`` is that first IK (forearms free) where it was solved already, on the same
+        targets, clearances and weights (the last drop check's).
 
         Returns:
             (actions (T, 45), the IK result, and with ``plan_forearm_for`` the forearm MPC's
@@ -213,11 +216,15 @@ class _Retargeter:
         n = len(targets)
         self.ctx.progress(desc, n, 0)
         t0 = time.perf_counter()
-        res = self.ik.solve_trajectory(targets, clear=clear, weights=weights)
+        if free is None:
+            res = self.ik.solve_trajectory(targets, clear=clear, weights=weights)
+        else:
+            res = free
         arm_u = arm = None
         if plan_forearm_for is not None:
-            self.ik_frames += n
-            self.ik_iters += int(res.iterations.sum())
+            if free is None:
+                self.ik_frames += n
+                self.ik_iters += int(res.iterations.sum())
             fixed, arm_u, terms = servo_forearm(
                 res.qpos, plan_forearm_for, guided, self._forearm_qpos, self._servos,
                 self._arm_lo, self._arm_hi)
@@ -442,8 +449,20 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
     return out
 
 
+def _ik_masks(led: np.ndarray, guided: np.ndarray, params) -> tuple[np.ndarray, np.ndarray]:
+    """(clear, weights) of the expert IK: which fingers stay above the keys, and their weights.
+
+    Equal fingertip weights for the presses and the guided approaches: favouring onsets over
+    hovering fingers measured worse (the neglected fingers then hit neighbouring keys). The
+    other hovering fingers only need to stay clear of the keys (a hard IK constraint), so
+    their human positions are a weak preference.
+    """
+    clear = led < 0
+    return clear, np.where(clear & ~guided, params["hover_weight"], 1.0)
+
+
 def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
-                      ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+                      ) -> tuple[np.ndarray, list[tuple[int, int, int, int]], Any]:
     """Removes presses the IK cannot reach (beyond the hand's span, across the other hand).
 
     An unreachable press target is not merely missed: the IK spreads its error over the hand,
@@ -453,16 +472,16 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
     met exactly). (Also cutting holds whose error grows later measured worse on nocturne.)
 
     Returns:
-        (key_of_finger without those presses, their (start, end, finger, key)).
+        (key_of_finger without those presses, their (start, end, finger, key), the IK of the
+        schedule as given, or None when the check is off).
     """
     limit = params["drop_mm"] * 1e-3
     if limit <= 0:
-        return kof, []
+        return kof, [], None
     targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth, params)
-    clear = led < 0
+    clear, weights = _ik_masks(led, guided, params)
     t0 = time.perf_counter()
-    res = rt.ik.solve_trajectory(targets, clear=clear,
-                                 weights=np.where(clear & ~guided, params["hover_weight"], 1.0))
+    res = rt.ik.solve_trajectory(targets, clear=clear, weights=weights)
     rt.ik_s += time.perf_counter() - t0
     rt.ik_frames += len(targets)
     rt.ik_iters += int(res.iterations.sum())
@@ -477,7 +496,7 @@ def _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params
         if np.nanmin(err) > limit:
             out[t:end, f] = -1
             dropped.append((int(t), int(end), int(f), int(k)))
-    return out, dropped
+    return out, dropped, res
 
 
 def hand_over(kof: np.ndarray, presses: list[tuple[int, int, int, int]], pad: int
@@ -614,27 +633,27 @@ def run(ctx: StageContext) -> dict[str, Any]:
     nominal_rep = rt.replay(nominal)
 
     depth = np.full(kof.shape, params["press_depth_m"])
-    kof, unreachable = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
+    kof, unreachable, checked = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
     handed_over = rolled = 0
     dropped = len(unreachable)
     if unreachable:
+        checked = None  # the check's IK was of a schedule with those presses
         kof, handed_over, rolled = hand_over(kof, unreachable,
                                              params["lead_steps"] + _APPROACH_STEPS)
         dropped -= handed_over + rolled
         if handed_over or rolled:  # check the new presses (and the rest) once more
-            kof, again = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
+            kof, again, checked = _drop_unreachable(rt, ik_mod, fingertips, kof, depth, params)
             dropped += len(again)
+            if again:
+                checked = None
     from pandora_data.robot.expert import ClosedLoopExpert, ContactMap
 
     targets, led, guided = _expert_targets(ik_mod, fingertips, kof, depth, params)
-    # Equal fingertip weights: favouring onsets over hovering fingers measured worse (the
-    # neglected fingers then hit neighbouring keys).
-    clear = led < 0
-    # Presses first: hovering fingers only need to stay clear of the keys (a hard IK
-    # constraint), so their human positions are a weak preference.
-    weights = np.where(clear & ~guided, params["hover_weight"], 1.0)
+    clear, weights = _ik_masks(led, guided, params)
+    # Where the last drop check kept every press, it solved this very IK already.
     act, res, arm = rt.actions(targets, sustain, "retarget expert IK", clear=clear,
-                               weights=weights, plan_forearm_for=led, guided=guided)
+                               weights=weights, plan_forearm_for=led, guided=guided,
+                               free=checked)
     if not params["forearm_mpc"]:
         arm = None
     cmap = ContactMap(rt.env)
