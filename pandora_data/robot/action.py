@@ -19,7 +19,9 @@ from pandora_data.robot.scene import HandsScene, hands_scene
 ACTION_DIM = 45
 HAND_ACTIONS = 22
 SUSTAIN_INDEX = ACTION_DIM - 1
-FOREARM_ACTIONS = np.array([20, 21, 42, 43])  # forearm_tx, forearm_ty of the right, then left hand
+# forearm_tx, forearm_ty: the last two of each hand's actions (right hand, then left).
+FOREARM_ACTIONS = np.array([HAND_ACTIONS - 2, HAND_ACTIONS - 1,
+                            2 * HAND_ACTIONS - 2, 2 * HAND_ACTIONS - 1])
 
 
 _MAPS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
