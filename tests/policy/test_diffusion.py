@@ -83,3 +83,24 @@ def test_ddim_with_exact_noise_recovers_the_sample(steps: int) -> None:
 
     out = s.sample(oracle, x0.shape, torch.Generator().manual_seed(0))
     assert torch.allclose(out, x0, atol=1e-4)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_one_ddim_step_with_exact_noise_lands_on_the_previous_marginal(prediction: str) -> None:
+    # At a mid timestep, x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps; one deterministic step
+    # given the exact model output must land on sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps,
+    # abar being the cumulative product of (1 - beta) (a step built from alpha_t = 1 - beta_t
+    # alone lands elsewhere).
+    sched = NoiseSchedule.cosine(100)
+    s = DDIMSampler(sched, 10, prediction=prediction)
+    i = 4
+    t, t_prev = int(s.timesteps[i]), int(s.timesteps[i + 1])
+    assert (t, t_prev) == (50, 40)
+    abar = torch.cumprod(1 - cosine_betas(100), dim=0)
+    gen = torch.Generator().manual_seed(3)
+    x0 = torch.rand(2, 16, 45, generator=gen, dtype=torch.float64) * 1.8 - 0.9
+    eps = torch.randn(2, 16, 45, generator=gen, dtype=torch.float64)
+    x_t = abar[t].sqrt() * x0 + (1 - abar[t]).sqrt() * eps
+    out = s.step(i, x_t, eps if prediction == "epsilon" else x0)
+    want = abar[t_prev].sqrt() * x0 + (1 - abar[t_prev]).sqrt() * eps
+    assert torch.allclose(out, want, atol=1e-9)

@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from pandora_data.errors import PandoraError
-from pandora_policy.data import open_shards
-from pandora_policy.env import SongEnv, episode_midi
+from pandora_data.schema import ACTION_DIM
+from pandora_policy.data import FeatureRange, fit_normalizer, open_shards
+from pandora_policy.env import ResidualActions, SongEnv, episode_midi
 from pandora_policy.evaluate import evaluate, markdown_table, rollout
-from pandora_policy.policy import PolicyConfig
+from pandora_policy.policy import DiffusionPolicy, PolicyConfig
 from pandora_policy.train import TrainConfig, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -95,3 +96,55 @@ def test_episode_midi_and_song_env_observations(song, tmp_path: Path) -> None:
     assert res.steps == env.num_steps == len(ep["action"])
     with pytest.raises(PandoraError, match="carries no MIDI"):
         episode_midi({"song_id": "x", "meta": {}}, tmp_path)
+
+
+def _stub_policy(shards: Path, residual: bool, y: np.ndarray) -> DiffusionPolicy:
+    """A real policy whose DDIM sampler is replaced by a known normalised chunk ``y`` (Tp, A),
+    with a target normaliser far from the identity (asymmetric, a different range per action)."""
+    reader = open_shards(shards)
+    norm = fit_normalizer(reader, [0], residual)
+    norm.features["target"] = FeatureRange(np.full(ACTION_DIM, -0.2),
+                                           np.linspace(0.1, 0.5, ACTION_DIM))
+    cfg = PolicyConfig(down_dims=(32, 64), cond_embed_dim=32, step_embed_dim=16, ddim_steps=2,
+                       residual=residual)
+    policy = DiffusionPolicy(cfg, norm)
+    known = torch.from_numpy(y)
+
+    def sample_normalized(cond, *args, **kwargs):
+        return known[None].expand(cond.shape[0], -1, -1).clone()
+
+    policy.sample_normalized = sample_normalized  # type: ignore[method-assign]
+    return policy
+
+
+@pytest.mark.parametrize("residual", [True, False])
+def test_executed_action_is_nominal_plus_unnormalised_prediction(song, tmp_path: Path,
+                                                                 residual: bool) -> None:
+    shards, _ = song
+    reader = open_shards(shards)
+    ep = reader.episode(0)
+    nominal = ep["action.nominal"]
+    cfg = PolicyConfig()
+    y = np.linspace(-0.9, 0.7, cfg.n_pred * ACTION_DIM, dtype=np.float32).reshape(
+        cfg.n_pred, ACTION_DIM)
+    policy = _stub_policy(shards, residual, y)
+    env = SongEnv(episode_midi(reader.episode_meta(0), tmp_path))
+    executed: list[np.ndarray] = []
+    step = env.step
+    env.step = lambda a: (executed.append(np.array(a, dtype=np.float64)), step(a))[1]
+    res = rollout(env, nominal, policy)
+    assert res.chunks == int(np.ceil(res.steps / cfg.n_act))
+    pred = policy.normalizer.features["target"].unnormalize(y)  # (Tp, A) in action units
+    assert not np.allclose(pred, y, atol=1e-2)  # the normaliser is no identity
+    for t, a in enumerate(executed):
+        want = pred[cfg.n_obs - 1 + t % cfg.n_act] + (nominal[t] if residual else 0.0)
+        np.testing.assert_allclose(a, want, atol=1e-5, err_msg=f"step {t}")
+
+
+def test_residual_actions_add_the_residual_to_the_nominal() -> None:
+    nominal = np.arange(3 * ACTION_DIM, dtype=np.float32).reshape(3, ACTION_DIM) / 100
+    out = np.full(ACTION_DIM, 0.25, dtype=np.float32)
+    ra = ResidualActions(nominal, residual=True)
+    np.testing.assert_allclose(ra(1, out), nominal[1] + 0.25)
+    np.testing.assert_allclose(ra(7, out), nominal[2] + 0.25)  # past the end: the last nominal
+    np.testing.assert_allclose(ResidualActions(None, residual=False)(0, out), out)
