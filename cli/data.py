@@ -171,6 +171,24 @@ def build(
 
 
 @app.command()
+def corpus(
+    collection: Annotated[str, typer.Argument(help="bach-chorales | piano (music21's corpus).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Manifest (.toml) to write.")],
+    limit: Annotated[int | None, typer.Option("--limit", min=1, help="First N songs only.")] = None,
+) -> None:
+    """Write a manifest of a named collection of music21's bundled (public-domain) corpus."""
+    with fail_on_user_error():
+        from pandora_data.music import corpus as mcorpus
+        from pandora_data.workdir import write_text
+
+        pieces = mcorpus.collection(collection, limit)
+        write_text(out, mcorpus.manifest_text(
+            pieces, f"{collection}: {len(pieces)} songs from music21's corpus"))
+        console.print(f"wrote {out}: {len(pieces)} songs ({collection}); build them with "
+                      f"`pandora-data build {out} --out shards/{out.stem} -j 2`")
+
+
+@app.command()
 def validate(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder.")]) -> None:
     """Check a shard dataset: schema, index continuity, NaN/inf, stats vs data."""
     with fail_on_user_error():

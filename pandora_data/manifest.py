@@ -5,7 +5,8 @@ A manifest is an array of ``[[songs]]`` tables; relative paths resolve against t
     [[songs]]
     id = "stan-1"                                    # [a-z0-9-]+, unique
     video = "https://www.youtube.com/watch?v=..."    # URL or path; omitted for a MIDI-only song
-    midi = "midi/stan-1.mid"                         # URL, path, or "robopianist:<name>"
+    midi = "midi/stan-1.mid"                         # URL, path, "robopianist:<name>" or
+                                                     # "music21:<corpus path>"
     offset_s = 0.0                                   # optional override of the automatic alignment
     source = "..."; license = "..."                  # provenance, copied into reports and shards
 
@@ -28,6 +29,8 @@ from pandora_data.errors import PandoraError
 _ID_RE = re.compile(r"^[a-z0-9-]+$")
 _URL_RE = re.compile(r"^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
 ROBOPIANIST_SCHEME = "robopianist:"
+MUSIC21_SCHEME = "music21:"  # a score of music21's bundled corpus (pandora_data.music.corpus)
+_MIDI_SCHEMES = (ROBOPIANIST_SCHEME, MUSIC21_SCHEME)
 _SONG_KEYS = {"id", "video", "midi", "offset_s", "source", "license", "keyboard", "transpose",
               "task"}
 _KEYBOARD_KEYS = {"corners", "lowest_pitch"}
@@ -46,7 +49,8 @@ class Song:
 
     Attributes:
         id: unique id, ``[a-z0-9-]+``; names the work dir and the episode.
-        midi: URL, absolute path, or ``robopianist:<relative path in robopianist/music/data>``.
+        midi: URL, absolute path, ``robopianist:<relative path in robopianist/music/data>`` or
+            ``music21:<music21 corpus path>``.
         video: URL or absolute path, or None for a MIDI-only song.
         offset_s: manual alignment override (video time of MIDI time 0, s), or None for automatic.
     """
@@ -85,7 +89,7 @@ def _err(file: Path | str, song: str | None, fld: str | None, msg: str) -> Pando
 
 
 def _resolve(base: Path, value: str) -> str:
-    if is_url(value) or value.startswith(ROBOPIANIST_SCHEME):
+    if is_url(value) or value.startswith(_MIDI_SCHEMES):
         return value
     p = Path(value).expanduser()
     return str(p if p.is_absolute() else (base / p).resolve())
@@ -133,7 +137,7 @@ def _parse_song(path: Path, base: Path, raw: Any, label: str) -> Song:
     if not isinstance(midi, str) or not midi.strip():
         raise _err(path, label, "midi", "missing; give a MIDI path or URL")
     midi = _resolve(base, midi)
-    if not is_url(midi) and not midi.startswith(ROBOPIANIST_SCHEME) and not Path(midi).exists():
+    if not is_url(midi) and not midi.startswith(_MIDI_SCHEMES) and not Path(midi).exists():
         raise _err(path, label, "midi", f"file not found: {midi}")
     video = raw.get("video")
     if video is not None:

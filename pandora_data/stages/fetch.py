@@ -10,7 +10,8 @@ a format choice capped at ``fetch.max_height`` that needs no ffmpeg merge: the b
 holding audio and video, else the best video-only file, else the smallest one. A socket timeout
 (``fetch.timeout_s``) and bounded retries (``fetch.retries``) make a dead host fail in seconds with
 one line. MIDI URLs are plain HTTP(S) GETs (httpx); ``robopianist:<path>`` names a MIDI file shipped
-in the robopianist package (``robopianist/music/data/<path>``).
+in the robopianist package (``robopianist/music/data/<path>``); ``music21:<path>`` a score of
+music21's bundled corpus, written as two-hand piano MIDI by :mod:`pandora_data.music.corpus`.
 
 Skip-by-hash: a local source is an input file (hashed by content); a URL is a parameter, so
 fetching the same URL again is a no-op while the outputs exist (``--force`` re-downloads).
@@ -33,7 +34,7 @@ import av
 import numpy as np
 
 from pandora_data.errors import PandoraError, StageError
-from pandora_data.manifest import ROBOPIANIST_SCHEME, is_url
+from pandora_data.manifest import MUSIC21_SCHEME, ROBOPIANIST_SCHEME, is_url
 from pandora_data.runner import StageContext, StageSpec
 from pandora_data.vision import frames as vframes
 from pandora_data.workdir import SongDir, atomic_path, file_hash, write_bytes, write_json
@@ -79,6 +80,10 @@ def _midi_input(song_midi: str) -> Path | None:
         return None
     if song_midi.startswith(ROBOPIANIST_SCHEME):
         return robopianist_midi(song_midi)
+    if song_midi.startswith(MUSIC21_SCHEME):
+        from pandora_data.music import corpus
+
+        return corpus.score_file(song_midi)  # hashed as the input: a new encoding refetches
     return Path(song_midi)
 
 
@@ -118,9 +123,15 @@ def http_get(url: str, timeout_s: float, retries: int, max_bytes: int = _MAX_MID
 
 def fetch_midi(source: str, dest: Path, timeout_s: float, retries: int) -> dict[str, Any]:
     """Fetches the song's MIDI (URL, path or ``robopianist:``) to ``dest``; returns its report."""
+    corpus_info = None
     if is_url(source):
         data = http_get(source, timeout_s, retries)
         resolved = source
+    elif source.startswith(MUSIC21_SCHEME):
+        from pandora_data.music import corpus
+
+        resolved = str(corpus.score_file(source))
+        data, corpus_info = corpus.piece_midi(source)
     else:
         p = _midi_input(source)
         assert p is not None
@@ -130,8 +141,11 @@ def fetch_midi(source: str, dest: Path, timeout_s: float, retries: int) -> dict[
         resolved = str(p)
     _check_midi(data, source)
     write_bytes(dest, data)
-    return {"source": source, "resolved": resolved, "path": str(dest), "hash": file_hash(dest),
-            "size_bytes": len(data)}
+    out = {"source": source, "resolved": resolved, "path": str(dest), "hash": file_hash(dest),
+           "size_bytes": len(data)}
+    if corpus_info is not None:
+        out["corpus"] = corpus_info  # hands, tempo, fermatas: what was made of the score
+    return out
 
 
 # -- video --------------------------------------------------------------------------------------
@@ -337,6 +351,11 @@ def _inputs(ctx: StageContext) -> dict[str, Path | None]:
 def _params(ctx: StageContext) -> dict[str, Any]:
     s = ctx.song
     p: dict[str, Any] = {"midi_url": s.midi if is_url(s.midi) else None}
+    if s.midi.startswith(MUSIC21_SCHEME):
+        from pandora_data.music import corpus
+
+        p["music21"] = {"work": s.midi, "tempo_qpm": corpus.DEFAULT_TEMPO_QPM,
+                        "fermata_hold_ql": corpus.FERMATA_HOLD_QL}
     if s.video is not None:
         p["video_url"] = s.video if is_url(s.video) else None
         p["max_height"] = _opts(ctx)[0] if is_url(s.video) else None  # a copy has no format choice
