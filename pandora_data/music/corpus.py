@@ -53,6 +53,8 @@ LICENSE = ("public domain (work); encoding from the music21 corpus, distributed 
 
 # Voices of a four-part chorale, by hand (part names as music21's encodings spell them).
 _CHORALE_VOICES = {_RIGHT: ("soprano", "alto"), _LEFT: ("tenor", "bass")}
+_SATB_PARTS = 4
+_PIANO_STAVES = 2
 # Two-staff keyboard scores in the corpus that fit two hands (upper staff right, lower left).
 PIANO_PIECES = (
     "joplin/maple_leaf_rag",
@@ -152,22 +154,32 @@ def _parse(name: str) -> Any:
     return corpus.parse(corpus_path(name))
 
 
+def _voice_part(parts: list[Any], voice: str) -> Any | None:
+    """The first part whose name starts with ``voice`` ("Bass Continuo" is the bass)."""
+    for p in parts:
+        if str(p.partName or "").strip().lower().startswith(voice):
+            return p
+    return None
+
+
 def hand_parts(score: Any) -> dict[str, list[Any]]:
-    """The score's parts by hand: chorale voices by name, else the two staves of a piano score.
+    """The score's parts by hand: chorale voices by name (four unnamed parts in score order),
+    else the two staves of a piano score; instrumental parts of a chorale are left out.
 
     Raises:
         PandoraError: the score is neither a four-voice chorale nor a two-staff keyboard piece.
     """
     parts = list(score.parts)
-    by_name = {str(p.partName or "").strip().lower(): p for p in parts}
-    voices = {h: [by_name.get(v) for v in vs] for h, vs in _CHORALE_VOICES.items()}
+    voices = {h: [_voice_part(parts, v) for v in vs] for h, vs in _CHORALE_VOICES.items()}
     if all(p is not None for vs in voices.values() for p in vs):
         return {h: list(vs) for h, vs in voices.items()}
-    if len(parts) == 2:
+    if len(parts) == _SATB_PARTS and not any(p.partName for p in parts):
+        return {_RIGHT: parts[:2], _LEFT: parts[2:]}
+    if len(parts) == _PIANO_STAVES:
         return {_RIGHT: [parts[0]], _LEFT: [parts[1]]}
     names = ", ".join(str(p.partName) for p in parts)
-    raise PandoraError(f"{score.metadata.corpusFilePath if score.metadata else 'score'}: parts "
-                       f"({names}) are neither soprano/alto/tenor/bass nor two piano staves")
+    raise PandoraError(f"parts ({names}) are neither soprano/alto/tenor/bass nor two piano "
+                       "staves; pick another work")
 
 
 def _has_fermata(n: Any) -> bool:
