@@ -34,13 +34,16 @@ from pandora_data.tables import read_table
 from pandora_data.workdir import SongDir
 
 _SAMPLE_S = 0.5  # memory sampling period
+_STATUS_S = 60.0  # a status line this often (elapsed, episodes written, peak RSS so far)
 _MIB = float(1 << 20)
 
 
 class _PeakRss:
-    """Samples the RSS of this process and its descendants until stopped."""
+    """Samples the RSS of this process and its descendants until stopped; every
+    :data:`_STATUS_S` prints how many of ``episodes`` exist (so a long build shows progress)."""
 
-    def __init__(self) -> None:
+    def __init__(self, episodes: list[Path]) -> None:
+        self.episodes = episodes
         self.tree_peak = 0
         self.process_peak = 0
         self._stop = threading.Event()
@@ -48,7 +51,13 @@ class _PeakRss:
 
     def _run(self) -> None:
         me = psutil.Process()
+        t0 = last = time.perf_counter()
         while not self._stop.is_set():
+            if time.perf_counter() - last >= _STATUS_S:
+                last = time.perf_counter()
+                done = sum(p.is_file() for p in self.episodes)
+                print(f"[{last - t0:.0f} s] {done}/{len(self.episodes)} episodes, peak RSS "
+                      f"{self.tree_peak / _MIB:.0f} MiB", flush=True)
             total, biggest = 0, 0
             for p in [me, *me.children(recursive=True)]:
                 try:
@@ -95,7 +104,8 @@ def main() -> None:
     options = dict(args.option)
     cores = args.jobs if args.executor == "local" else (os.cpu_count() or 1)
     t0 = time.perf_counter()
-    with _PeakRss() as rss:
+    episodes = [SongDir.of(args.workdir, s.id).episode for s in songs]
+    with _PeakRss(episodes) as rss:
         results = runner.run_songs(songs, args.workdir, list(runner.STAGE_ORDER),
                                    options=options, force=args.force, jobs=args.jobs,
                                    executor=args.executor, show_progress=False)

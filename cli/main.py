@@ -136,6 +136,8 @@ def eval_(
     device: str = typer.Option("cpu", help="Policy device."),
     oracle: str = typer.Option("local", help="Reward oracle for reward terms: local|none|http."),
     threads: int | None = typer.Option(1, help="torch CPU threads (1 is fastest for batch 1)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Songs evaluated in parallel "
+                             "(processes); each batches DDIM across its songs' rollouts."),
 ) -> None:
     """Closed-loop RoboPianist rollouts: policy vs IK nominal; writes eval.json and eval.md."""
     import torch
@@ -147,7 +149,8 @@ def eval_(
         torch.set_num_threads(threads)
     song_list = [s.strip() for s in songs.split(",") if s.strip()] if songs else None
     result = evaluate(checkpoint, dataset, song_list, ddim_steps, no_residual, video, seed,
-                      device, oracle=oracle, log=lambda m: _err.print(m, highlight=False))
+                      device, oracle=oracle, log=lambda m: _err.print(m, highlight=False),
+                      jobs=jobs)
     _console.print(markdown_table(result), highlight=False, markup=False)
     _console.print(f"-> {checkpoint / 'eval' / 'eval.json'}", highlight=False)
 

@@ -41,6 +41,7 @@ NOMINAL_NAME = "IK nominal"
 POLICY_NAME = "Residual DDIM policy"
 ABSOLUTE_POLICY_NAME = "DDIM policy (absolute)"
 EVAL_DIR = "eval"
+DEFAULT_BATCH_ROLLOUTS = 8  # policy rollouts in one lock-step DDIM batch (memory: one env each)
 
 
 @dataclass
@@ -90,49 +91,129 @@ def rollout(
             (fine-tuning learns from them).
         generator: RNG for the DDIM noise (default: a fresh one seeded with ``seed``).
     """
-    residual = policy.config.residual if policy is not None else True
-    actions = ResidualActions(nominal, residual)
     gen = generator if generator is not None else torch.Generator().manual_seed(seed)
-    obs = env.reset()
-    n = env.num_steps
-    h = policy.config.horizons if policy is not None else None
-    history: deque[dict[str, np.ndarray]] = deque(maxlen=h.n_obs if h else 1)
+    (res,) = rollouts(
+        [env], [nominal], policy, [human_fingertips], ddim_steps, eta, [gen],
+        on_frame=None if on_frame is None else lambda _j, e: on_frame(e),
+        on_chunk=None if on_chunk is None else lambda _j, c, y: on_chunk(c, y))
+    return res
+
+
+@dataclass
+class _Lane:
+    """One rollout of a lock-step batch: its env, actions, observation history and chunk."""
+
+    env: SongEnv
+    actions: ResidualActions
+    human: np.ndarray | None
+    gen: torch.Generator
+    history: deque
+    obs: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     chunk: np.ndarray | None = None
-    ci, chunks, policy_s = 0, 0, 0.0
+    ci: int = 0
+    chunks: int = 0
+    policy_s: float = 0.0
+    wall_s: float = 0.0
+    done: bool = False
+
+
+def _frame(lane: _Lane, policy: DiffusionPolicy, t: int) -> dict[str, np.ndarray]:
+    frame = dict(lane.obs)
+    if policy.config.use_fingertips:
+        if lane.human is None:
+            raise PandoraError("this policy needs observation.fingertips in the episode")
+        frame[FINGERTIPS] = lane.human[min(t, len(lane.human) - 1)]
+    return frame
+
+
+def _window(history: deque, n_obs: int) -> dict[str, np.ndarray]:
+    window = list(history)
+    window = [window[0]] * (n_obs - len(window)) + window  # pad like training
+    return {k: np.stack([f[k] for f in window]) for k in window[-1]}
+
+
+def _sample_chunks(lanes: list[_Lane], policy: DiffusionPolicy, ddim_steps: int | None,
+                   eta: float | None, on_chunk: Callable | None, index: list[int]) -> None:
+    """One batched DDIM call for every lane whose chunk is used up (``index``: their numbers).
+
+    Each lane's initial noise comes from its own generator, so a rollout's chunks do not
+    depend on which other rollouts share its batch (eta = 0).
+    """
+    h = policy.config.horizons
+    ts = time.perf_counter()
+    cond = torch.cat([policy.cond_from_frames(_window(ln.history, h.n_obs)) for ln in lanes])
+    shape = (1, policy.config.n_pred, policy.config.action_dim)
+    x_init = torch.cat([torch.randn(shape, generator=ln.gen, device="cpu") for ln in lanes])
+    y = policy.sample_normalized(cond, ddim_steps, eta, lanes[0].gen, x_init)
+    y = y.float().cpu().numpy()
+    pred = policy.normalizer.features["target"].unnormalize(y)
+    share = (time.perf_counter() - ts) / len(lanes)
+    for r, (ln, j) in enumerate(zip(lanes, index, strict=True)):
+        ln.policy_s += share
+        if on_chunk is not None:
+            on_chunk(j, cond[r : r + 1], y[r])
+        ln.chunk = pred[r, h.n_obs - 1 : h.n_obs - 1 + h.n_act]
+        ln.ci, ln.chunks = 0, ln.chunks + 1
+
+
+def rollouts(
+    envs: Sequence[SongEnv],
+    nominals: Sequence[np.ndarray | None],
+    policy: DiffusionPolicy | None = None,
+    humans: Sequence[np.ndarray | None] | None = None,
+    ddim_steps: int | None = None,
+    eta: float | None = None,
+    generators: Sequence[torch.Generator] | None = None,
+    seed: int = 0,
+    on_frame: Callable[[int, SongEnv], None] | None = None,
+    on_chunk: Callable[[int, torch.Tensor, np.ndarray], None] | None = None,
+) -> list[RolloutResult]:
+    """Plays several episodes in lock step, the policy's chunks of all of them in one DDIM batch.
+
+    Every rollout starts at step 0 and re-plans every Ta steps, so their chunks fall due together;
+    one batched denoiser call serves them all. Arguments as :func:`rollout`, one entry per
+    rollout; ``generators`` default to one seeded with ``seed`` each (the same noise a single
+    rollout gets); callbacks get the rollout's number first.
+    """
+    k = len(envs)
+    residual = policy.config.residual if policy is not None else True
+    n_obs = policy.config.n_obs if policy is not None else 1
+    gens = list(generators) if generators is not None else [
+        torch.Generator().manual_seed(seed) for _ in range(k)]
+    lanes = [_Lane(env, ResidualActions(nom, residual), hum, g, deque(maxlen=n_obs))
+             for env, nom, hum, g in zip(envs, nominals, humans or [None] * k, gens, strict=True)]
+    for ln in lanes:
+        ln.obs = ln.env.reset()
     t0 = time.perf_counter()
-    for t in range(n):
-        if policy is None:
-            a = actions.nominal_at(t)
-        else:
-            frame = dict(obs)
-            if policy.config.use_fingertips:
-                if human_fingertips is None:
-                    raise PandoraError("this policy needs observation.fingertips in the episode")
-                frame[FINGERTIPS] = human_fingertips[min(t, len(human_fingertips) - 1)]
-            history.append(frame)
-            if chunk is None or ci >= h.n_act:
-                window = list(history)
-                window = [window[0]] * (h.n_obs - len(window)) + window  # pad like training
-                frames = {k: np.stack([f[k] for f in window]) for k in window[-1]}
-                ts = time.perf_counter()
-                cond = policy.cond_from_frames(frames)
-                y = policy.sample_normalized(cond, ddim_steps, eta, gen)[0].float().cpu().numpy()
-                pred = policy.normalizer.features["target"].unnormalize(y)
-                policy_s += time.perf_counter() - ts
-                if on_chunk is not None:
-                    on_chunk(cond, y)
-                chunk = pred[h.n_obs - 1 : h.n_obs - 1 + h.n_act]
-                ci, chunks = 0, chunks + 1
-            a = actions(t, chunk[ci])
-            ci += 1
-        obs, done = env.step(a)
-        if on_frame is not None:
-            on_frame(env)
-        if done:
-            break
-    wall = time.perf_counter() - t0
-    rec = env.record()
-    return RolloutResult(rec, metrics_of(rec), len(rec.key_states), wall, policy_s, chunks)
+    t = 0
+    while not all(ln.done for ln in lanes):
+        live = [j for j, ln in enumerate(lanes) if not ln.done]
+        if policy is not None:
+            for j in live:
+                lanes[j].history.append(_frame(lanes[j], policy, t))
+            due = [j for j in live
+                   if lanes[j].chunk is None or lanes[j].ci >= policy.config.n_act]
+            if due:
+                _sample_chunks([lanes[j] for j in due], policy, ddim_steps, eta, on_chunk, due)
+        for j in live:
+            ln = lanes[j]
+            if policy is None:
+                a = ln.actions.nominal_at(t)
+            else:
+                a = ln.actions(t, ln.chunk[ln.ci])
+                ln.ci += 1
+            ln.obs, over = ln.env.step(a)
+            if on_frame is not None:
+                on_frame(j, ln.env)
+            if over or t + 1 >= ln.env.num_steps:
+                ln.done, ln.wall_s = True, time.perf_counter() - t0
+        t += 1
+    out = []
+    for ln in lanes:
+        rec = ln.env.record()
+        out.append(RolloutResult(rec, metrics_of(rec), len(rec.key_states), ln.wall_s,
+                                 ln.policy_s, ln.chunks))
+    return out
 
 
 def _reward_terms(rec: StepRecord, human: np.ndarray | None, dt: float, song: str,
@@ -173,10 +254,10 @@ def _jsonable(x: Any) -> Any:
 
 def is_midi_source(song: str) -> bool:
     """A --songs entry naming a MIDI (path, URL or robopianist:<file>) rather than a song id."""
-    from pandora_data.manifest import ROBOPIANIST_SCHEME
+    from pandora_data.manifest import MUSIC21_SCHEME, ROBOPIANIST_SCHEME
 
-    return song.startswith(ROBOPIANIST_SCHEME) or song.lower().split("?")[0].endswith(
-        (".mid", ".midi"))
+    return song.startswith((ROBOPIANIST_SCHEME, MUSIC21_SCHEME)) or song.lower().split(
+        "?")[0].endswith((".mid", ".midi"))
 
 
 def select_episodes(reader: Any, songs: Sequence[str] | None) -> list[int]:
@@ -205,13 +286,17 @@ def planned_episode(midi: str, workdir: Path) -> tuple[str, dict[str, np.ndarray
     same stage code (fetch, align, retarget) that builds datasets.
     """
     from pandora_data import runner
-    from pandora_data.manifest import ROBOPIANIST_SCHEME, Song, single
+    from pandora_data.manifest import MUSIC21_SCHEME, ROBOPIANIST_SCHEME, Song, single
     from pandora_data.tables import read_table
     from pandora_data.workdir import SongDir
 
     if midi.startswith(ROBOPIANIST_SCHEME):
         stem = Path(midi[len(ROBOPIANIST_SCHEME):]).stem
         song = Song(id="".join(c if c.isalnum() else "-" for c in stem.lower()).strip("-"), midi=midi)
+    elif midi.startswith(MUSIC21_SCHEME):
+        from pandora_data.music.corpus import song_id
+
+        song = Song(id=song_id(midi[len(MUSIC21_SCHEME):]), midi=midi)
     else:
         (song,) = single(midi, None)
     (res,) = runner.run_songs([song], workdir, ["fetch", "align", "retarget"], show_progress=False)
@@ -247,6 +332,103 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@dataclass
+class _Item:
+    """One song to evaluate: its episode columns and environment."""
+
+    song: str
+    episode: int | None
+    frames: dict[str, np.ndarray]
+    env: SongEnv
+
+
+def _open_items(reader: Any, items: Sequence[int | str], tmp: Path,
+                say: Callable[[str], None]) -> list[_Item]:
+    out = []
+    for item in items:
+        if isinstance(item, str):
+            say(f"{item}: no episode in the dataset; planning its nominal (MIDI-only planner)")
+            song, frames, midi = planned_episode(item, tmp / "planned")
+            out.append(_Item(song, None, frames, SongEnv(midi)))
+        else:
+            meta = reader.episode_meta(item)
+            out.append(_Item(meta["song_id"], item, reader.episode(item),
+                             SongEnv(episode_midi(meta, tmp))))
+    return out
+
+
+def _song_row(it: _Item, base: RolloutResult, pol: RolloutResult, oracle: str,
+              recorder: _VideoRecorder | None) -> dict:
+    """eval.json's entry of one song: metrics of both rollouts, timing, reward terms, video."""
+    row: dict[str, Any] = {
+        "song": it.song, "episode": it.episode, "steps": pol.steps,
+        "policy": pol.metrics, "nominal": base.metrics,
+        "timing": {"policy_rollout_s": pol.wall_s, "policy_sampling_s": pol.policy_s,
+                   "chunks": pol.chunks, "nominal_rollout_s": base.wall_s,
+                   "ms_per_chunk": 1e3 * pol.policy_s / max(pol.chunks, 1)},
+    }
+    if recorder is not None:
+        row["video"] = recorder.finish(pol.record, it.env.control_timestep)
+    human = it.frames.get(FINGERTIPS)
+    rewards = {}
+    for key, res in (("policy", pol), ("nominal", base)):
+        terms = _reward_terms(res.record, human, it.env.control_timestep, it.song, oracle)
+        if terms is not None:
+            rewards[key] = terms
+    if rewards:
+        row["rewards"] = rewards
+    return row
+
+
+def _evaluate_items(checkpoint: str, dataset: str, items: Sequence[int | str], steps: int,
+                    seed: int, device: str, use_ema: bool, oracle: str, video: bool, out: str,
+                    lanes: int, threads: int | None = None,
+                    log: Callable[[str], None] | None = None) -> list[dict]:
+    """Rows of ``items`` evaluated in this process; policy rollouts ``lanes`` at a time in one
+    DDIM batch. Module-level so that ``--jobs`` workers can run it."""
+    if threads:
+        torch.set_num_threads(threads)
+    say = log or (lambda _m: None)
+    policy = load_policy(checkpoint, use_ema=use_ema, device=device)
+    reader = open_shards(dataset)
+    rows = []
+    with temp_midi_dir() as tmp:
+        for b in range(0, len(items), lanes):
+            batch = _open_items(reader, items[b : b + lanes], Path(tmp), say)
+            bases = []
+            for it in batch:
+                say(f"{it.song}: nominal rollout ({it.env.num_steps} steps)")
+                bases.append(rollout(it.env, it.frames[NOMINAL]))
+            say(f"{', '.join(it.song for it in batch)}: policy rollouts, DDIM {steps} steps, "
+                f"{len(batch)} in one batch")
+            recs = [_VideoRecorder(Path(out) / f"{it.song}.mp4", it.env) if video else None
+                    for it in batch]
+            pols = rollouts([it.env for it in batch], [it.frames[NOMINAL] for it in batch],
+                            policy, [it.frames.get(FINGERTIPS) for it in batch], steps,
+                            seed=seed,
+                            on_frame=(lambda j, e, r=recs: r[j].add(e)) if video else None)
+            rows += [_song_row(it, base, pol, oracle, rec)
+                     for it, base, pol, rec in zip(batch, bases, pols, recs, strict=True)]
+    return rows
+
+
+def _evaluate_parallel(jobs: int, items: list[int | str], kwargs: dict,
+                       say: Callable[[str], None]) -> list[dict]:
+    """Songs split round-robin over ``jobs`` worker processes; rows in ``items``' order."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    groups = [items[g::jobs] for g in range(jobs) if items[g::jobs]]
+    say(f"evaluating {len(items)} song(s) in {len(groups)} processes")
+    with ProcessPoolExecutor(len(groups), mp_context=mp.get_context("spawn")) as pool:
+        futs = [pool.submit(_evaluate_items, items=g, threads=1, **kwargs) for g in groups]
+        parts = [f.result() for f in futs]
+    by_item: dict[Any, dict] = {}
+    for g, rows in zip(groups, parts, strict=True):
+        by_item.update(zip(g, rows, strict=True))
+    return [by_item[i] for i in items]
+
+
 def evaluate(
     checkpoint: str | Path,
     dataset: str | Path,
@@ -260,6 +442,8 @@ def evaluate(
     oracle: str = "local",
     out_dir: str | Path | None = None,
     log: Callable[[str], None] | None = None,
+    jobs: int = 1,
+    batch: int = DEFAULT_BATCH_ROLLOUTS,
 ) -> dict:
     """Evaluates a trained run on the dataset's songs; writes eval.json and eval.md.
 
@@ -276,58 +460,30 @@ def evaluate(
         oracle: reward oracle kind for the composite reward terms ("local", "none", "http").
         out_dir: output folder (default ``<checkpoint>/eval``).
         log: optional progress messages.
+        jobs: worker processes, songs split between them (1: all in this process).
+        batch: policy rollouts played in lock step with one batched DDIM call per chunk.
 
     Returns:
         The eval.json content.
     """
     say = log or (lambda _m: None)
+    if jobs < 1 or batch < 1:
+        raise PandoraError(f"--jobs {jobs} / batch {batch}: give positive numbers")
     policy = load_policy(checkpoint, use_ema=use_ema, device=device)
     if no_residual and policy.config.residual:
         raise PandoraError(f"--no-residual: {checkpoint} was trained on residual targets; "
                            "evaluate an absolute-action run (train it with --no-residual)")
     steps = int(ddim_steps or policy.config.ddim_steps)
-    reader = open_shards(dataset)
-    episodes = select_episodes(reader, songs)
+    items: list[int | str] = list(select_episodes(open_shards(dataset), songs))
+    items += [s for s in (songs or []) if is_midi_source(s)]
     out = Path(out_dir) if out_dir is not None else Path(checkpoint) / EVAL_DIR
-    rows = []
-    with temp_midi_dir() as tmp:
-        for item in list(episodes) + [s for s in (songs or []) if is_midi_source(s)]:
-            if isinstance(item, str):
-                say(f"{item}: no episode in the dataset; planning its nominal (MIDI-only planner)")
-                song, frames, midi = planned_episode(item, Path(tmp) / "planned")
-                i = None
-                env = SongEnv(midi)
-            else:
-                i = item
-                meta = reader.episode_meta(i)
-                song = meta["song_id"]
-                frames = reader.episode(i)
-                env = SongEnv(episode_midi(meta, tmp))
-            nominal = frames[NOMINAL]
-            human = frames.get(FINGERTIPS)
-            say(f"{song}: nominal rollout ({env.num_steps} steps)")
-            base = rollout(env, nominal)
-            say(f"{song}: policy rollout, DDIM {steps} steps")
-            recorder = _VideoRecorder(out / f"{song}.mp4", env) if video else None
-            pol = rollout(env, nominal, policy, human, steps, seed=seed,
-                          on_frame=recorder.add if recorder else None)
-            row: dict[str, Any] = {
-                "song": song, "episode": i, "steps": pol.steps,
-                "policy": pol.metrics, "nominal": base.metrics,
-                "timing": {"policy_rollout_s": pol.wall_s, "policy_sampling_s": pol.policy_s,
-                           "chunks": pol.chunks, "nominal_rollout_s": base.wall_s,
-                           "ms_per_chunk": 1e3 * pol.policy_s / max(pol.chunks, 1)},
-            }
-            if recorder is not None:
-                row["video"] = recorder.finish(pol.record, env.control_timestep)
-            rewards = {}
-            for key, res in (("policy", pol), ("nominal", base)):
-                terms = _reward_terms(res.record, human, env.control_timestep, song, oracle)
-                if terms is not None:
-                    rewards[key] = terms
-            if rewards:
-                row["rewards"] = rewards
-            rows.append(row)
+    kwargs = {"checkpoint": str(checkpoint), "dataset": str(dataset), "steps": steps,
+              "seed": seed, "device": device, "use_ema": use_ema, "oracle": oracle,
+              "video": video, "out": str(out), "lanes": batch}
+    if jobs > 1 and len(items) > 1:
+        rows = _evaluate_parallel(min(jobs, len(items)), items, kwargs, say)
+    else:
+        rows = _evaluate_items(items=items, log=say, **kwargs)
     result = {
         "checkpoint": str(checkpoint), "dataset": str(dataset), "ddim_steps": steps,
         "residual": policy.config.residual, "down_dims": list(policy.config.down_dims),

@@ -14,7 +14,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.schema import ACTION_DIM
 from pandora_policy.data import FeatureRange, fit_normalizer, open_shards
 from pandora_policy.env import ResidualActions, SongEnv, episode_midi
-from pandora_policy.evaluate import evaluate, markdown_table, rollout
+from pandora_policy.evaluate import evaluate, markdown_table, rollout, rollouts
 from pandora_policy.policy import DiffusionPolicy, PolicyConfig
 from pandora_policy.train import TrainConfig, train
 
@@ -73,8 +73,12 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
     # A song with no episode: its nominal comes from the MIDI-only planner + IK retargeting.
     unseen = tmp_path / "unseen.mid"
     unseen.write_bytes(midi.read_bytes())
-    planned = evaluate(run, shards, songs=["two-second", str(unseen)], out_dir=tmp_path / "ev2")
+    planned = evaluate(run, shards, songs=["two-second", str(unseen)], out_dir=tmp_path / "ev2",
+                       jobs=2)
     assert [r["song"] for r in planned["songs"]] == ["two-second", "unseen"]
+    # Two processes (--jobs 2) play the dataset's song exactly as one process does.
+    for method in ("policy", "nominal"):
+        assert planned["songs"][0][method] == row[method]
     assert planned["songs"][1]["episode"] is None and planned["songs"][1]["steps"] >= 38
     assert 0.0 <= planned["songs"][1]["nominal"]["onset_f1"] <= 1.0
     with pytest.raises(PandoraError, match="residual"):
@@ -148,3 +152,23 @@ def test_residual_actions_add_the_residual_to_the_nominal() -> None:
     np.testing.assert_allclose(ra(1, out), nominal[1] + 0.25)
     np.testing.assert_allclose(ra(7, out), nominal[2] + 0.25)  # past the end: the last nominal
     np.testing.assert_allclose(ResidualActions(None, residual=False)(0, out), out)
+
+
+def test_lock_step_rollouts_equal_single_rollouts(song, tmp_path: Path) -> None:
+    # Batching the DDIM calls of several rollouts changes no rollout: each has its own noise.
+    shards, _ = song
+    reader = open_shards(shards)
+    ep = reader.episode(0)
+    norm = fit_normalizer(reader, [0], True)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(PolicyConfig(down_dims=(32, 64), cond_embed_dim=32,
+                                          step_embed_dim=16, ddim_steps=2), norm).eval()
+    midi = episode_midi(reader.episode_meta(0), tmp_path)
+    envs = [SongEnv(midi), SongEnv(midi)]
+    gens = [torch.Generator().manual_seed(s) for s in (1, 2)]
+    both = rollouts(envs, [ep["action.nominal"]] * 2, policy, generators=gens)
+    for k, seed in enumerate((1, 2)):
+        one = rollout(envs[k], ep["action.nominal"], policy, seed=seed)
+        assert one.chunks == both[k].chunks
+        np.testing.assert_array_equal(one.record.key_states, both[k].record.key_states)
+        np.testing.assert_allclose(one.record.fingertips, both[k].record.fingertips, atol=1e-4)
