@@ -16,6 +16,7 @@ interrupted one stopped (mid-epoch included).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -185,26 +186,36 @@ def _val_loss(model: DiffusionPolicy, loader: DataLoader | None, device: torch.d
     return total / max(n, 1)
 
 
-def train(
-    cfg: TrainConfig,
-    pcfg: PolicyConfig | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    on_step: Callable[[int, float], None] | None = None,
-) -> dict:
-    """Trains (or resumes) a policy on the shards at ``cfg.dataset`` into ``cfg.out``.
+@dataclass
+class _Session:
+    """Everything one training run holds: data, model, optimiser, RNG and position."""
 
-    Args:
-        cfg: optimisation settings.
-        pcfg: architecture; on resume it is read from the run directory instead.
-        resume: continue from ``cfg.out``'s ``train_state.pt``.
-        progress: show a rich progress bar (rank 0).
-        on_step: optional callback (step, loss) after each optimiser step.
+    cfg: TrainConfig
+    pcfg: PolicyConfig
+    d: _Dist
+    device: torch.device
+    out: Path
+    policy: DiffusionPolicy
+    ema: EMA
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    gen: torch.Generator
+    loader: DataLoader
+    sampler: Any
+    val_loader: DataLoader | None
+    n_windows: int
+    steps_per_epoch: int
+    total: int
+    train_json: dict
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    log: dict = dataclasses.field(default_factory=lambda: {"steps": [], "epochs": []})
 
-    Returns:
-        Summary dict: ``steps``, ``epochs``, ``final_loss``, ``val_loss``, ``samples_per_s``,
-        ``run_dir``, ``world_size``, and ``policy`` (this process's trained DiffusionPolicy).
-    """
+
+def _setup(cfg: TrainConfig, pcfg: PolicyConfig | None, resume: bool) -> _Session:
+    """Device, process group, data, policy, EMA, optimiser and schedule of a (resumed) run."""
     d = _dist_from_env()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -214,10 +225,10 @@ def train(
     if device.type == "cuda":
         torch.cuda.set_device(device)
     out = Path(cfg.out)
-    state_path = out / STATE_FILE
     if resume:
-        if not state_path.is_file():
-            raise PandoraError(f"--resume: {state_path} does not exist; start without --resume")
+        if not (out / STATE_FILE).is_file():
+            raise PandoraError(f"--resume: {out / STATE_FILE} does not exist; start without "
+                               "--resume")
         saved = json.loads((out / CONFIG_FILE).read_text())
         pcfg = PolicyConfig.from_json(saved["policy"])
     pcfg = pcfg or PolicyConfig()
@@ -245,126 +256,180 @@ def train(
         opt, lambda s: lr_lambda(s, total, warmup, cfg.lr, cfg.lr_min)
     )
     gen = torch.Generator().manual_seed(cfg.seed * _NOISE_SEED_STRIDE + d.rank)
-    step, epoch, batch_in_epoch = 0, 0, 0
-    log: dict[str, list] = {"steps": [], "epochs": []}
-    if resume:
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
-        from safetensors.torch import load_file
-
-        tensors = load_file(str(out / "model.safetensors"))
-        policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        ema.module.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
-        ema.optimization_step = int(st["ema_step"])
-        opt.load_state_dict(st["optimizer"])
-        sched.load_state_dict(st["scheduler"])
-        gen.set_state(st["generators"][d.rank] if d.rank < len(st["generators"])
-                      else st["generators"][0])
-        step, epoch, batch_in_epoch = int(st["step"]), int(st["epoch"]), int(st["batch_in_epoch"])
-        log = json.loads((out / LOG_FILE).read_text()) if (out / LOG_FILE).is_file() else log
     model: torch.nn.Module = policy
     if d.enabled:
         model = torch.nn.parallel.DistributedDataParallel(
             policy, device_ids=[device.index] if device.type == "cuda" else None
         )
-    autocast = (
-        torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
-        else contextlib.nullcontext()
-    )
     train_json = asdict(cfg) | {"world_size": d.world_size, "train_episodes": train_eps,
                                 "val_episodes": val_eps}
+    s = _Session(cfg, pcfg, d, device, out, policy, ema, model, opt, sched, gen, loader, sampler,
+                 val_loader, n_windows, steps_per_epoch, total, train_json)
+    if resume:
+        _restore(s)
+    return s
 
-    def checkpoint(next_epoch: int, next_batch: int) -> None:
-        gens = [gen.get_state()]
-        if d.enabled:
-            gathered: list[Any] = [None] * d.world_size
-            dist.all_gather_object(gathered, gen.get_state())
-            gens = gathered
-        if not d.is_main:
-            return
-        out.mkdir(parents=True, exist_ok=True)
-        save_policy(out, policy, ema.module, train_json)
-        state = {
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "generators": gens, "step": step, "epoch": next_epoch,
-            "batch_in_epoch": next_batch, "ema_step": ema.optimization_step,
-        }
-        with atomic_path(state_path) as tmp:
-            torch.save(state, tmp)
-        write_json(out / LOG_FILE, log)
-        _save_curve(log, out / CURVE_FILE)
 
-    bar = _Bar(progress and d.is_main, total, step)
-    t0, samples0 = time.perf_counter(), 0
-    last_loss = float("nan")
-    window_losses: list[float] = []
-    done_in_epoch = batch_in_epoch
+def _restore(s: _Session) -> None:
+    """Loads weights, EMA, optimiser, schedule, noise RNG and position from the run dir."""
+    from safetensors.torch import load_file
+
+    st = torch.load(s.out / STATE_FILE, map_location="cpu", weights_only=True)
+    tensors = load_file(str(s.out / "model.safetensors"))
+    s.policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    s.ema.module.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
+    s.ema.optimization_step = int(st["ema_step"])
+    s.opt.load_state_dict(st["optimizer"])
+    s.sched.load_state_dict(st["scheduler"])
+    rank = s.d.rank
+    s.gen.set_state(st["generators"][rank] if rank < len(st["generators"])
+                    else st["generators"][0])
+    s.step, s.epoch = int(st["step"]), int(st["epoch"])
+    s.batch_in_epoch = int(st["batch_in_epoch"])
+    if (s.out / LOG_FILE).is_file():
+        s.log = json.loads((s.out / LOG_FILE).read_text())
+
+
+def _checkpoint(s: _Session, next_epoch: int, next_batch: int) -> None:
+    """Writes the policy, the resume state, the log and the curve (rank 0)."""
+    gens = [s.gen.get_state()]
+    if s.d.enabled:
+        gathered: list[Any] = [None] * s.d.world_size
+        dist.all_gather_object(gathered, s.gen.get_state())
+        gens = gathered
+    if not s.d.is_main:
+        return
+    s.out.mkdir(parents=True, exist_ok=True)
+    save_policy(s.out, s.policy, s.ema.module, s.train_json)
+    state = {
+        "optimizer": s.opt.state_dict(), "scheduler": s.sched.state_dict(),
+        "generators": gens, "step": s.step, "epoch": next_epoch,
+        "batch_in_epoch": next_batch, "ema_step": s.ema.optimization_step,
+    }
+    with atomic_path(s.out / STATE_FILE) as tmp:
+        torch.save(state, tmp)
+    write_json(s.out / LOG_FILE, s.log)
+    _save_curve(s.log, s.out / CURVE_FILE)
+
+
+@dataclass
+class _Progress:
+    """Running counters of the loop (for the log, the bar and a Ctrl-C checkpoint)."""
+
+    bar: Any
+    on_step: Callable[[int, float], None] | None
+    t0: float
+    samples: int = 0
+    last_loss: float = float("nan")
+    window_losses: list = dataclasses.field(default_factory=list)
+    done_in_epoch: int = 0
+
+
+def _optimiser_step(s: _Session, batch: dict, autocast: Any) -> float:
+    cond = batch["cond"].to(s.device, non_blocking=True)
+    target = batch["target"].to(s.device, non_blocking=True)
+    with autocast:
+        loss = s.model(cond, target, s.gen)
+    s.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(s.policy.parameters(), s.cfg.grad_clip)
+    s.opt.step()
+    s.sched.step()
+    s.ema.update(s.policy)
+    s.step += 1
+    return float(loss.detach())
+
+
+def _run_epoch(s: _Session, pr: _Progress, autocast: Any) -> int:
+    """Trains one epoch (from ``s.batch_in_epoch`` on); returns the last batch index seen."""
+    s.sampler.set_epoch(s.epoch)
+    s.policy.train()
+    epoch_losses = []
+    b = -1
+    for b, batch in enumerate(s.loader):
+        if b < s.batch_in_epoch:
+            continue  # resuming mid-epoch: this epoch's first batches are done
+        n = len(batch["cond"])
+        pr.last_loss = _optimiser_step(s, batch, autocast)
+        pr.done_in_epoch = b + 1
+        pr.samples += n * s.d.world_size
+        epoch_losses.append(pr.last_loss)
+        pr.window_losses.append(pr.last_loss)
+        if s.step % s.cfg.log_every == 0 or s.step == s.total:
+            s.log["steps"].append({"step": s.step, "epoch": s.epoch,
+                                   "loss": float(np.mean(pr.window_losses)),
+                                   "lr": s.sched.get_last_lr()[0]})
+            pr.window_losses = []
+        pr.bar.advance(s.step, pr.last_loss, s.epoch)
+        if pr.on_step is not None:
+            pr.on_step(s.step, pr.last_loss)
+        if s.step >= s.total:
+            break
+    finished_epoch = s.step < s.total or b + 1 >= s.steps_per_epoch
+    s.batch_in_epoch = 0 if finished_epoch else b + 1
+    elapsed = time.perf_counter() - pr.t0
+    val = _val_loss(s.ema.module, s.val_loader, s.device) if s.d.is_main else None
+    s.log["epochs"].append({
+        "epoch": s.epoch, "step": s.step,
+        "train_loss": float(np.mean(epoch_losses)) if epoch_losses else None,
+        "val_loss": val, "lr": s.sched.get_last_lr()[0],
+        "samples_per_s": pr.samples / max(elapsed, 1e-9),
+    })
+    if finished_epoch:
+        s.epoch += 1
+    pr.done_in_epoch = s.batch_in_epoch
+    if s.step >= s.total or s.epoch % s.cfg.checkpoint_every == 0:
+        _checkpoint(s, s.epoch, s.batch_in_epoch)
+    return b
+
+
+def train(
+    cfg: TrainConfig,
+    pcfg: PolicyConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_step: Callable[[int, float], None] | None = None,
+) -> dict:
+    """Trains (or resumes) a policy on the shards at ``cfg.dataset`` into ``cfg.out``.
+
+    Args:
+        cfg: optimisation settings.
+        pcfg: architecture; on resume it is read from the run directory instead.
+        resume: continue from ``cfg.out``'s ``train_state.pt``.
+        progress: show a rich progress bar (rank 0).
+        on_step: optional callback (step, loss) after each optimiser step.
+
+    Returns:
+        Summary dict: ``steps``, ``epochs``, ``final_loss``, ``val_loss``, ``samples_per_s``,
+        ``run_dir``, ``world_size``, and ``policy`` (this process's trained DiffusionPolicy).
+    """
+    s = _setup(cfg, pcfg, resume)
+    autocast = (
+        torch.autocast("cuda", dtype=torch.bfloat16) if s.device.type == "cuda"
+        else contextlib.nullcontext()
+    )
+    pr = _Progress(_Bar(progress and s.d.is_main, s.total, s.step), on_step,
+                   time.perf_counter(), done_in_epoch=s.batch_in_epoch)
     try:
-        while step < total and epoch < cfg.epochs:
-            sampler.set_epoch(epoch)
-            policy.train()
-            epoch_losses = []
-            b = -1
-            for b, batch in enumerate(loader):
-                if b < batch_in_epoch:
-                    continue  # resuming mid-epoch: this epoch's first batches are done
-                cond = batch["cond"].to(device, non_blocking=True)
-                target = batch["target"].to(device, non_blocking=True)
-                with autocast:
-                    loss = model(cond, target, gen)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-                opt.step()
-                sched.step()
-                ema.update(policy)
-                step += 1
-                done_in_epoch = b + 1
-                samples0 += len(cond) * d.world_size
-                last_loss = float(loss.detach())
-                epoch_losses.append(last_loss)
-                window_losses.append(last_loss)
-                if step % cfg.log_every == 0 or step == total:
-                    log["steps"].append({"step": step, "epoch": epoch,
-                                         "loss": float(np.mean(window_losses)),
-                                         "lr": sched.get_last_lr()[0]})
-                    window_losses = []
-                bar.advance(step, last_loss, epoch)
-                if on_step is not None:
-                    on_step(step, last_loss)
-                if step >= total:
-                    break
-            finished_epoch = step < total or b + 1 >= steps_per_epoch
-            batch_in_epoch = 0 if finished_epoch else b + 1
-            elapsed = time.perf_counter() - t0
-            val = _val_loss(ema.module, val_loader, device) if d.is_main else None
-            log["epochs"].append({
-                "epoch": epoch, "step": step,
-                "train_loss": float(np.mean(epoch_losses)) if epoch_losses else None,
-                "val_loss": val, "lr": sched.get_last_lr()[0],
-                "samples_per_s": samples0 / max(elapsed, 1e-9),
-            })
-            if finished_epoch:
-                epoch += 1
-            done_in_epoch = batch_in_epoch
-            if step >= total or epoch % cfg.checkpoint_every == 0:
-                checkpoint(epoch, batch_in_epoch)
+        while s.step < s.total and s.epoch < cfg.epochs:
+            _run_epoch(s, pr, autocast)
     except KeyboardInterrupt:
         # Ctrl-C: keep what was learnt so far; `--resume` continues from this very batch.
-        if not d.enabled:
-            checkpoint(epoch, done_in_epoch)
+        if not s.d.enabled:
+            _checkpoint(s, s.epoch, pr.done_in_epoch)
         raise
     finally:
-        bar.close()
-    elapsed = time.perf_counter() - t0
+        pr.bar.close()
+    elapsed = time.perf_counter() - pr.t0
     summary = {
-        "run_dir": str(out), "steps": step, "epochs": epoch, "final_loss": last_loss,
-        "val_loss": log["epochs"][-1]["val_loss"] if log["epochs"] else None,
-        "samples_per_s": samples0 / max(elapsed, 1e-9), "world_size": d.world_size,
-        "train_windows": n_windows, "device": str(device),
+        "run_dir": str(s.out), "steps": s.step, "epochs": s.epoch, "final_loss": pr.last_loss,
+        "val_loss": s.log["epochs"][-1]["val_loss"] if s.log["epochs"] else None,
+        "samples_per_s": pr.samples / max(elapsed, 1e-9), "world_size": s.d.world_size,
+        "train_windows": s.n_windows, "device": str(s.device),
     }
-    if d.enabled:
+    if s.d.enabled:
         dist.barrier()
-    summary["policy"] = policy
+    summary["policy"] = s.policy
     return summary
 
 
