@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -148,6 +149,90 @@ def _mean(per_song: dict[str, dict]) -> dict:
     return {k: float(np.mean([v[k] for v in per_song.values()])) for k in keys}
 
 
+def _check_args(oracle: str, eta: float, rollouts_per_iter: int, iterations: int) -> None:
+    if oracle not in ORACLE_KINDS:
+        raise PandoraError(f"--oracle {oracle!r}: use one of {', '.join(ORACLE_KINDS)}")
+    if eta <= 0:
+        raise PandoraError(f"eta={eta}: exploration rollouts need stochastic DDIM (eta > 0)")
+    if rollouts_per_iter < 2:
+        raise PandoraError("rollouts_per_iter must be >= 2: weights compare rollouts")
+    if iterations < 0:
+        raise PandoraError("iterations must be >= 0")
+
+
+def _load_songs(dataset: Path, songs: Sequence[str] | None, tmp: str) -> list[_Song]:
+    reader = open_shards(dataset)
+    out = []
+    for i in select_episodes(reader, songs):
+        meta = reader.episode_meta(i)
+        frames = reader.episode(i)
+        extra = meta.get("meta") or {}
+        out.append(_Song(meta["song_id"], SongEnv(episode_midi(meta, tmp)), frames[NOMINAL],
+                         frames.get(FINGERTIPS), str(extra.get(_STYLE_HINTS_KEY, ""))))
+    return out
+
+
+@dataclass
+class _Batch:
+    """One iteration's training chunks: conditioning, sampled targets, weights, rewards."""
+
+    cond: torch.Tensor
+    target: torch.Tensor
+    weight: torch.Tensor
+    rewards: list[np.ndarray]
+
+
+def _collect(song_list: list[_Song], policy: DiffusionPolicy, cfg: FinetuneConfig,
+             rollout_gen: torch.Generator, orc_arg: Any, w: RewardWeights,
+             dev: torch.device) -> _Batch:
+    """K stochastic rollouts per song, their chunks scored and weighted per chunk position."""
+    ta = policy.config.n_act
+    policy.eval()
+    conds, targets, wts, rewards = [], [], [], []
+    for s in song_list:
+        song_r, song_c, song_x = [], [], []
+        for _ in range(cfg.rollouts_per_iter):
+            rec, c, x = _sample_rollout(s.env, s.nominal, policy, s.human, cfg.ddim_steps,
+                                        cfg.eta, rollout_gen)
+            r = score_chunks(_as_rollout(rec, s), ta, orc_arg, w, audio=cfg.audio)
+            n = min(len(r), len(c))
+            song_r.append(r[:n])
+            song_c.append(c[:n])
+            song_x.append(x[:n])
+        n = min(len(r) for r in song_r)
+        rr = np.stack([r[:n] for r in song_r])
+        wt = chunk_weights(rr, cfg.beta)
+        for k in range(cfg.rollouts_per_iter):
+            conds.append(song_c[k][:n])
+            targets.append(song_x[k][:n])
+            wts.append(wt[k])
+        rewards.append(rr)
+    return _Batch(torch.from_numpy(np.concatenate(conds)).to(dev),
+                  torch.from_numpy(np.concatenate(targets)).to(dev),
+                  torch.from_numpy(np.concatenate(wts).astype(np.float32)).to(dev), rewards)
+
+
+def _update(policy: DiffusionPolicy, ema: EMA, opt: torch.optim.Optimizer, b: _Batch,
+            cfg: FinetuneConfig, batch_rng: np.random.Generator,
+            noise_gen: torch.Generator) -> list[float]:
+    """``grad_steps`` minibatch steps of the weighted denoising loss; returns their losses."""
+    policy.train()
+    losses = []
+    dev = b.cond.device
+    for _ in range(cfg.grad_steps):
+        idx = torch.from_numpy(batch_rng.choice(len(b.cond), min(cfg.batch_size, len(b.cond)),
+                                                replace=False)).to(dev)
+        per = policy.loss(b.cond[idx], b.target[idx], noise_gen, reduction="none")
+        loss = (b.weight[idx] * per).sum() / b.weight[idx].sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        opt.step()
+        ema.update(policy)
+        losses.append(float(loss.detach()))
+    return losses
+
+
 def run(
     checkpoint: Path,
     dataset: Path,
@@ -198,14 +283,7 @@ def run(
         precision, recall, f1, onset_f1, R), ``mean``, ``iterations_log``, ``config``, ``out``.
     """
     say = log or (lambda _m: None)
-    if oracle not in ORACLE_KINDS:
-        raise PandoraError(f"--oracle {oracle!r}: use one of {', '.join(ORACLE_KINDS)}")
-    if eta <= 0:
-        raise PandoraError(f"eta={eta}: exploration rollouts need stochastic DDIM (eta > 0)")
-    if rollouts_per_iter < 2:
-        raise PandoraError("rollouts_per_iter must be >= 2: weights compare rollouts")
-    if iterations < 0:
-        raise PandoraError("iterations must be >= 0")
+    _check_args(oracle, eta, rollouts_per_iter, iterations)
     checkpoint = Path(checkpoint)
     out = Path(out) if out is not None else checkpoint.with_name(
         f"{checkpoint.name}-finetune-{oracle}")
@@ -215,7 +293,6 @@ def run(
     orc_arg = "none" if orc is None else orc
     policy = load_policy(checkpoint, use_ema=True, device=dev)
     steps = int(ddim_steps or policy.config.ddim_steps)
-    ta = policy.config.n_act
     ema = EMA(policy, max_decay=_EMA_MAX_DECAY)
     opt = torch.optim.AdamW(policy.parameters(), lr=lr)
     torch.manual_seed(seed)
@@ -225,65 +302,23 @@ def run(
     cfg = FinetuneConfig(str(checkpoint), str(dataset), str(out), oracle, iterations,
                          rollouts_per_iter, beta, steps, eta, lr, grad_steps, batch_size,
                          grad_clip, seed, audio)
-    reader = open_shards(dataset)
     history: list[dict] = []
     with temp_midi_dir() as tmp:
-        song_list = []
-        for i in select_episodes(reader, songs):
-            meta = reader.episode_meta(i)
-            frames = reader.episode(i)
-            extra = meta.get("meta") or {}
-            song_list.append(_Song(meta["song_id"], SongEnv(episode_midi(meta, tmp)),
-                                   frames[NOMINAL], frames.get(FINGERTIPS),
-                                   str(extra.get(_STYLE_HINTS_KEY, ""))))
+        song_list = _load_songs(dataset, songs, tmp)
         say(f"finetune: {len(song_list)} song(s), oracle {oracle}, {iterations} iteration(s) x "
             f"{rollouts_per_iter} rollouts, DDIM {steps} steps eta {eta}")
         before = _evaluate(song_list, ema.module, steps, seed, orc_arg, w)
         say(f"before: F1 {_mean(before)['f1']:.3f}, R {_mean(before)['R']:.3f}")
         for it in range(iterations):
             t0 = time.perf_counter()
-            policy.eval()
-            conds, targets, wts, rewards = [], [], [], []
-            for s in song_list:
-                song_r, song_c, song_x = [], [], []
-                for _ in range(rollouts_per_iter):
-                    rec, c, x = _sample_rollout(s.env, s.nominal, policy, s.human, steps, eta,
-                                                rollout_gen)
-                    r = score_chunks(_as_rollout(rec, s), ta, orc_arg, w, audio=audio)
-                    n = min(len(r), len(c))
-                    song_r.append(r[:n])
-                    song_c.append(c[:n])
-                    song_x.append(x[:n])
-                n = min(len(r) for r in song_r)
-                rr = np.stack([r[:n] for r in song_r])
-                wt = chunk_weights(rr, beta)
-                for k in range(rollouts_per_iter):
-                    conds.append(song_c[k][:n])
-                    targets.append(song_x[k][:n])
-                    wts.append(wt[k])
-                rewards.append(rr)
-            cond_t = torch.from_numpy(np.concatenate(conds)).to(dev)
-            targ_t = torch.from_numpy(np.concatenate(targets)).to(dev)
-            w_t = torch.from_numpy(np.concatenate(wts).astype(np.float32)).to(dev)
-            policy.train()
-            losses = []
-            for _ in range(grad_steps):
-                idx = torch.from_numpy(batch_rng.choice(len(cond_t), min(batch_size,
-                                                                         len(cond_t)),
-                                                        replace=False)).to(dev)
-                per = policy.loss(cond_t[idx], targ_t[idx], noise_gen, reduction="none")
-                loss = (w_t[idx] * per).sum() / w_t[idx].sum()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
-                opt.step()
-                ema.update(policy)
-                losses.append(float(loss.detach()))
-            all_r = np.concatenate([r.ravel() for r in rewards])
+            b = _collect(song_list, policy, cfg, rollout_gen, orc_arg, w, dev)
+            losses = _update(policy, ema, opt, b, cfg, batch_rng, noise_gen)
+            all_r = np.concatenate([r.ravel() for r in b.rewards])
             entry = {
-                "iteration": it, "chunks": int(len(cond_t)),
+                "iteration": it, "chunks": int(len(b.cond)),
                 "chunk_reward_mean": float(all_r.mean()), "chunk_reward_std": float(all_r.std()),
-                "weight_max": float(w_t.max()), "loss": float(np.mean(losses)) if losses else None,
+                "weight_max": float(b.weight.max()),
+                "loss": float(np.mean(losses)) if losses else None,
                 "wall_s": time.perf_counter() - t0,
             }
             history.append(entry)
@@ -292,6 +327,11 @@ def run(
         policy.eval()
         save_policy(out, policy, ema.module, {"finetune": asdict(cfg)})
         after = _evaluate(song_list, ema.module, steps, seed, orc_arg, w)
+    return _result(out, orc, before, after, history, cfg, w, say)
+
+
+def _result(out: Path, orc: Any, before: dict, after: dict, history: list[dict],
+            cfg: FinetuneConfig, w: RewardWeights, say: Callable[[str], None]) -> dict:
     mb, ma = _mean(before), _mean(after)
     say(f"after: F1 {ma['f1']:.3f} (before {mb['f1']:.3f}), R {ma['R']:.3f} "
         f"(before {mb['R']:.3f})")
