@@ -12,7 +12,10 @@ A manifest is an array of ``[[songs]]`` tables; relative paths resolve against t
 Optional per-song tables: ``[songs.keyboard]`` (calibration override: ``corners`` as four [u, v]
 pixels of the visible keyboard's front-left, front-right, back-right, back-left corners, and
 ``lowest_pitch``, the MIDI pitch of the leftmost fully visible white key) and ``transpose``
-(octaves to shift out-of-range MIDI pitches by). Unknown keys are errors so typos never pass silently.
+(octaves to shift out-of-range MIDI pitches by), and ``[songs.options]``: per-song stage options
+(``[songs.options.retarget]`` with ``press_depth_m = 0.012``, or dotted keys), validated against the
+stages' config dataclasses (:mod:`pandora_data.config`). Unknown keys are errors so typos never
+pass silently.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ _ID_RE = re.compile(r"^[a-z0-9-]+$")
 _URL_RE = re.compile(r"^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
 ROBOPIANIST_SCHEME = "robopianist:"
 _SONG_KEYS = {"id", "video", "midi", "offset_s", "source", "license", "keyboard", "transpose",
-              "task"}
+              "task", "options"}
 _KEYBOARD_KEYS = {"corners", "lowest_pitch"}
 _MAX_ABS_OFFSET_S = 3600.0
 
@@ -62,6 +65,7 @@ class Song:
     keyboard: KeyboardOverride | None = None
     manifest: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    options: dict[str, Any] = field(default_factory=dict)
 
     @property
     def midi_only(self) -> bool:
@@ -160,11 +164,27 @@ def _parse_song(path: Path, base: Path, raw: Any, label: str) -> Song:
         keyboard = _parse_keyboard(path, label, raw["keyboard"])
         if video is None:
             raise _err(path, label, "keyboard", "a keyboard override needs a video")
+    options = _parse_options(path, label, raw.get("options", {}))
     return Song(
         id=sid, midi=midi, video=video, offset_s=offset, source=raw.get("source", ""),
         license=raw.get("license", ""), task=raw.get("task", ""), transpose=transpose,
-        keyboard=keyboard, manifest=str(path),
+        keyboard=keyboard, manifest=str(path), options=options,
     )
+
+
+def _parse_options(path: Path, label: str, table: Any) -> dict[str, Any]:
+    """``[songs.options]``: per-song stage options (``[songs.options.retarget]`` tables or
+    dotted keys), checked against the stages' config dataclasses now, not when the stage runs."""
+    from pandora_data.config import check_options, flatten_options
+
+    if not isinstance(table, dict):
+        raise _err(path, label, "options", "must be a table, e.g. [songs.options.retarget]")
+    options = flatten_options(table)
+    try:
+        check_options(options, where=f"{path}: song {label!r}, field 'options'")
+    except PandoraError as e:
+        raise PandoraError(str(e)) from None
+    return options
 
 
 def _parse_keyboard(path: Path, label: str, kb: Any) -> KeyboardOverride:

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pandora_data.errors import PandoraError
 from pandora_data.manifest import Song
@@ -29,6 +29,7 @@ STAGE_ORDER: tuple[str, ...] = ("fetch", "track", "calibrate", "depth", "align",
 _VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopianist", "pretty_midi",
                      "librosa", "pyarrow", "av", "yt-dlp", "torch")
 REPORT_VERSION = 1
+_C = TypeVar("_C")
 _POLL_S = 0.2  # how often the parent refreshes progress from worker messages
 
 
@@ -55,6 +56,15 @@ class StageContext:
 
     def opt(self, key: str, default: Any = None) -> Any:
         return self.options.get(key, default)
+
+    def config(self, cls: type[_C]) -> _C:
+        """The stage config ``cls`` (:mod:`pandora_data.config`): its defaults, overridden by the
+        song's ``[songs.options]`` in the manifest, overridden by this run's options."""
+        from pandora_data.config import build_config
+
+        return build_config(cls, self.song.options, self.options,
+                            where=[f"manifest {self.song.manifest}, song {self.song.id!r}",
+                                   "command line"])
 
     def flag(self, key: str, default: bool) -> bool:
         """Option ``key`` as a bool: options may arrive as strings ("false", "0", "no", "off")."""
