@@ -1,7 +1,7 @@
 """The episode schema: per-frame features (names, dtypes, shapes, units), version, control rate.
 
 This module is the one source of truth for what a PANDORA episode contains. The shard store
-(:mod:`pandora_data.shards`), the retarget stage (which writes ``episode.parquet``) and the policy
+(:mod:`pandora_data.dataset`), the retarget stage (which writes ``episode.parquet``) and the policy
 data loader all read it from here.
 
 Conventions: the piano frame is RoboPianist's piano body frame (m); fingers use RoboPianist's
@@ -32,6 +32,39 @@ ACTION_DIM = 2 * HAND_ACTIONS + 1  # right hand, left hand, sustain (RoboPianist
 STATE_DIM = 2 * HAND_JOINTS  # right hand joints, then left hand joints.
 
 
+_SIDES = ("rh", "lh")  # robopianist's hand prefixes, right hand first (its action order).
+_FINGERS = ("thumb", "index", "middle", "ring", "little")
+# robopianist ShadowHand joints_pos order, per hand (26; robot/scene.py reads them from the model).
+_HAND_JOINT_NAMES = (
+    "WRJ2", "WRJ1", "FFJ4", "FFJ3", "FFJ2", "FFJ1", "MFJ4", "MFJ3", "MFJ2", "MFJ1",
+    "RFJ4", "RFJ3", "RFJ2", "RFJ1", "LFJ5", "LFJ4", "LFJ3", "LFJ2", "LFJ1",
+    "THJ5", "THJ4", "THJ3", "THJ2", "THJ1", "forearm_tx", "forearm_ty",
+)
+# robopianist ShadowHand actuators in its action order, per hand (22; A_xxJ0 drives J1 + J2).
+_HAND_ACTUATOR_NAMES = (
+    "A_WRJ2", "A_WRJ1", "A_THJ5", "A_THJ4", "A_THJ3", "A_THJ2", "A_THJ1",
+    "A_FFJ4", "A_FFJ3", "A_FFJ0", "A_MFJ4", "A_MFJ3", "A_MFJ0", "A_RFJ4", "A_RFJ3", "A_RFJ0",
+    "A_LFJ5", "A_LFJ4", "A_LFJ3", "A_LFJ0", "forearm_tx", "forearm_ty",
+)
+SUSTAIN = "sustain"
+_PITCH_CLASSES = ("C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B")
+_LOWEST_MIDI = 21  # key 0 is A0
+_SEMITONES_PER_OCTAVE = 12
+
+FINGER_NAMES: tuple[str, ...] = tuple(f"{h}_{f}" for h in _SIDES for f in _FINGERS)
+STATE_NAMES: tuple[str, ...] = tuple(f"{h}_{j}" for h in _SIDES for j in _HAND_JOINT_NAMES)
+ACTION_NAMES: tuple[str, ...] = (
+    *(f"{h}_{a}" for h in _SIDES for a in _HAND_ACTUATOR_NAMES), SUSTAIN)
+# Scientific pitch names of keys 0..87 (A0..C8), then the sustain pedal.
+KEY_NAMES: tuple[str, ...] = (
+    *(f"{_PITCH_CLASSES[m % _SEMITONES_PER_OCTAVE]}{m // _SEMITONES_PER_OCTAVE - 1}"
+      for m in range(_LOWEST_MIDI, _LOWEST_MIDI + NUM_KEYS)), SUSTAIN)
+LOOKAHEAD_NAMES: tuple[str, ...] = tuple(f"t+{k}" for k in range(N_STEPS_LOOKAHEAD + 1))
+XYZ: tuple[str, ...] = ("x", "y", "z")
+
+Names = tuple[str, ...] | dict[str, tuple[str, ...]] | None
+
+
 @dataclass(frozen=True)
 class Feature:
     """One per-frame feature.
@@ -39,35 +72,46 @@ class Feature:
     Attributes:
         dtype: numpy dtype name ("float32", "int64", "bool").
         shape: per-frame shape; () for scalars.
-        names: optional axis names (LeRobot's ``names``).
         unit: human-readable unit (docs and info.json).
         description: what the feature is.
-        stats: whether meta/stats.json carries mean/std/min/max for it.
+        names: LeRobot's ``names``: one name per element for a 1-D feature; for a 2-D feature a
+            mapping axis name -> names along that axis (in axis order); None for scalars.
+        stats: whether meta/stats.json carries statistics for it.
     """
 
     dtype: str
     shape: tuple[int, ...]
     unit: str = ""
     description: str = ""
-    names: list[str] | None = None
+    names: Names = None
     stats: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.names, dict):
+            got = tuple(len(v) for v in self.names.values())
+        elif self.names is not None:
+            got = (len(self.names),)
+        else:
+            return
+        if got != self.shape:
+            raise ValueError(f"names of shape {got} for a feature of shape {self.shape}")
 
     @property
     def size(self) -> int:
         return int(np.prod(self.shape)) if self.shape else 1
 
     def to_info(self) -> dict:
-        d = {"dtype": self.dtype, "shape": list(self.shape) if self.shape else [1]}
-        d["names"] = self.names
+        """The feature's meta/info.json entry (LeRobot: dtype, shape, names; + unit, description)."""
+        d: dict = {"dtype": self.dtype, "shape": list(self.shape) if self.shape else [1]}
+        if isinstance(self.names, dict):
+            d["names"] = {axis: list(v) for axis, v in self.names.items()}
+        else:
+            d["names"] = list(self.names) if self.names is not None else None
         if self.unit:
             d["unit"] = self.unit
         if self.description:
             d["description"] = self.description
         return d
-
-
-def _finger_names() -> list[str]:
-    return [f"{h}_{f}" for h in ("rh", "lh") for f in ("thumb", "index", "middle", "ring", "little")]
 
 
 INDEX_FEATURES: dict[str, Feature] = {
@@ -80,27 +124,33 @@ INDEX_FEATURES: dict[str, Feature] = {
 
 DATA_FEATURES: dict[str, Feature] = {
     "observation.state": Feature(
-        "float32", (STATE_DIM,), "rad|m", "hand joint positions (right 26, left 26) incl. forearm"
+        "float32", (STATE_DIM,), "rad|m", "hand joint positions (right 26, left 26) incl. forearm",
+        names=STATE_NAMES,
     ),
     "observation.piano_state": Feature(
-        "float32", (GOAL_DIM,), "", "simulated key activation (88) + sustain, from physics replay"
+        "float32", (GOAL_DIM,), "", "simulated key activation (88) + sustain, from physics replay",
+        names=KEY_NAMES,
     ),
     "observation.goal": Feature(
         "float32",
         (N_STEPS_LOOKAHEAD + 1, GOAL_DIM),
         "",
         "goal piano roll: current step + lookahead, 88 keys + sustain",
+        names={"lookahead": LOOKAHEAD_NAMES, "key": KEY_NAMES},
     ),
     "observation.fingertips": Feature(
-        "float32", (NUM_FINGERS, 3), "m", "human fingertip targets, piano frame", names=None
+        "float32", (NUM_FINGERS, 3), "m", "human fingertip targets, piano frame",
+        names={"finger": FINGER_NAMES, "axis": XYZ},
     ),
     "observation.fingering": Feature(
         "float32", (NUM_FINGERS,), "", "1 where the finger should press a key at this step",
-        names=_finger_names(),
+        names=FINGER_NAMES,
     ),
-    "action": Feature("float32", (ACTION_DIM,), "", "RoboPianist action, corrected expert"),
+    "action": Feature("float32", (ACTION_DIM,), "rad|m|on", "RoboPianist action, corrected expert",
+                      names=ACTION_NAMES),
     "action.nominal": Feature(
-        "float32", (ACTION_DIM,), "", "IK action from raw human targets, before press correction"
+        "float32", (ACTION_DIM,), "rad|m|on",
+        "IK action from raw human targets, before press correction", names=ACTION_NAMES,
     ),
 }
 
