@@ -13,7 +13,7 @@ DEMO_RUN := runs/demo
 DEMO_TRAIN := --epochs 100 --batch-size 32 --down-dims 64,128,256 --lr 1e-3 --prediction sample
 FINETUNE := --iterations 2 --rollouts-per-iter 2
 
-.PHONY: setup setup-test demo test lint bench clean
+.PHONY: setup setup-test demo test lint bench clean interop
 
 setup:
 	@scripts/setup.sh dev
@@ -35,6 +35,14 @@ demo: setup
 
 test: setup-test
 	$(VENV)/python -m pytest -q -p no:cacheprovider tests
+
+# LeRobot 0.4.4 itself loads and iterates the demo shards (its own venv, .venv-lerobot: ~8 GB and
+# ~11 minutes the first time, then a no-op). `build` is incremental: it only rewrites the shards.
+interop: setup
+	@scripts/setup_lerobot.sh
+	$(VENV)/pandora-data build manifests/demo.toml --workdir $(DEMO_WORK) --out $(DEMO_SHARDS)
+	$(VENV)/pandora-data validate $(DEMO_SHARDS)
+	.venv-lerobot/bin/python scripts/lerobot_check.py $(DEMO_SHARDS) --repo-id local/demo
 
 lint: setup
 	$(VENV)/ruff check .

@@ -79,6 +79,7 @@ def train(
     max_steps: int | None = typer.Option(None, help="Stop after this many optimiser steps."),
     lr: float = typer.Option(1e-4, help="Peak learning rate."),
     val_fraction: float = typer.Option(0.1, help="Share of episodes held out for validation."),
+    split: str = typer.Option("all", help="Dataset split to train on: train, val, test or all."),
     ddim_steps: int = typer.Option(10, help="Default DDIM steps stored in the checkpoint."),
     prediction: str = typer.Option("epsilon", help="Model output: epsilon (noise) or sample (x0)."),
     threads: int | None = typer.Option(None, help="torch CPU threads."),
@@ -98,7 +99,7 @@ def train(
         raise PandoraError(f"--out {out} already holds a run; pass --resume or pick a new --out")
     cfg = TrainConfig(dataset=str(dataset), out=str(out), epochs=epochs, batch_size=batch_size,
                       device=device, seed=seed, max_steps=max_steps, lr=lr,
-                      val_fraction=val_fraction, threads=threads)
+                      val_fraction=val_fraction, split=split, threads=threads)
     pcfg = PolicyConfig(down_dims=_parse_dims(down_dims), residual=not no_residual,
                         use_fingertips=fingertips, ddim_steps=ddim_steps, prediction=prediction)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)
@@ -136,6 +137,8 @@ def eval_(
     device: str = typer.Option("cpu", help="Policy device."),
     oracle: str = typer.Option("local", help="Reward oracle for reward terms: local|none|http."),
     threads: int | None = typer.Option(1, help="torch CPU threads (1 is fastest for batch 1)."),
+    split: str = typer.Option("all", help="Evaluate the songs of this dataset split: train, val, "
+                              "test or all."),
 ) -> None:
     """Closed-loop RoboPianist rollouts: policy vs IK nominal; writes eval.json and eval.md."""
     import torch
@@ -147,7 +150,8 @@ def eval_(
         torch.set_num_threads(threads)
     song_list = [s.strip() for s in songs.split(",") if s.strip()] if songs else None
     result = evaluate(checkpoint, dataset, song_list, ddim_steps, no_residual, video, seed,
-                      device, oracle=oracle, log=lambda m: _err.print(m, highlight=False))
+                      device, oracle=oracle, log=lambda m: _err.print(m, highlight=False),
+                      split=split)
     _console.print(markdown_table(result), highlight=False, markup=False)
     _console.print(f"-> {checkpoint / 'eval' / 'eval.json'}", highlight=False)
 

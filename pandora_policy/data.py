@@ -12,6 +12,9 @@ fingertips and absolute actions from ``meta/stats.json``; the goal from its know
 unseen in training still register); residuals from a pass over the training episodes (stats.json
 has no residual statistics).
 
+Episodes come from a song-level split of the dataset (:func:`training_episodes`; ``all`` by
+default), a seeded share of them held out for the validation loss.
+
 Small datasets are cached in memory (:class:`WindowDataset`); larger ones stream episode by episode
 through a shuffle buffer (:class:`StreamingWindowDataset`).
 """
@@ -29,6 +32,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
+from pandora_data.dataset.splits import ALL as ALL_SPLITS
 from pandora_data.errors import PandoraError
 from pandora_data.schema import ACTION_DIM, GOAL_DIM, N_STEPS_LOOKAHEAD, STATE_DIM
 
@@ -46,8 +50,8 @@ _SHUFFLE_BUFFER = 4096  # windows held by the streaming dataset's shuffle buffer
 
 
 def open_shards(root: str | Path) -> Any:
-    """Opens a shard store with :class:`pandora_data.shards.ShardReader`, as a user error if bad."""
-    from pandora_data.shards import ShardReader
+    """Opens a shard store with :class:`pandora_data.dataset.ShardReader`, user errors if bad."""
+    from pandora_data.dataset import ShardReader
 
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
@@ -198,6 +202,21 @@ def split_episodes(
     n_val = min(n_val, num_episodes - 1)  # always keep one training episode
     perm = np.random.default_rng(seed).permutation(num_episodes)
     return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
+
+
+def split_pool(reader: Any, split: str = ALL_SPLITS) -> list[int]:
+    """Episode indices of a dataset split (``train``, ``val``, ``test``; ``all``: every one)."""
+    return reader.split_episodes(split)
+
+
+def training_episodes(
+    reader: Any, split: str, val_fraction: float, seed: int
+) -> tuple[list[int], list[int]]:
+    """(train, val) episode indices: the episodes of ``split``, a seeded ``val_fraction`` of
+    them held out for the validation loss (:func:`split_episodes`)."""
+    pool = split_pool(reader, split)
+    train, val = split_episodes(len(pool), val_fraction, seed)
+    return [pool[i] for i in train], [pool[i] for i in val]
 
 
 @dataclass

@@ -30,7 +30,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.metrics import onset_f1, robopianist_prf
 from pandora_data.workdir import write_json, write_text
 
-from .data import FINGERTIPS, NOMINAL, open_shards
+from .data import ALL_SPLITS, FINGERTIPS, NOMINAL, open_shards, split_pool
 from .env import ResidualActions, SongEnv, StepRecord, episode_midi, temp_midi_dir
 from .policy import DiffusionPolicy, load_policy
 
@@ -179,21 +179,24 @@ def is_midi_source(song: str) -> bool:
         (".mid", ".midi"))
 
 
-def select_episodes(reader: Any, songs: Sequence[str] | None) -> list[int]:
-    """Episode indices to evaluate: the first episode of each requested song (default: all).
+def select_episodes(reader: Any, songs: Sequence[str] | None, split: str = ALL_SPLITS
+                    ) -> list[int]:
+    """Episode indices to evaluate: the first episode of each requested song of ``split``
+    (default: every song of the split; ``all``: of the dataset).
 
     Entries that name a MIDI file (see :func:`is_midi_source`) are skipped here: they have no
     episode and are planned by :func:`planned_episode`.
     """
     ids = reader.song_ids()
     first: dict[str, int] = {}
-    for i, s in enumerate(ids):
-        first.setdefault(s, i)
+    for i in split_pool(reader, split):
+        first.setdefault(ids[i], i)
     if not songs:
         return list(first.values())
     missing = [s for s in songs if s not in first and not is_midi_source(s)]
     if missing:
-        raise PandoraError(f"--songs: {', '.join(missing)} not in the dataset; it has "
+        where = "the dataset" if split == ALL_SPLITS else f"split {split!r}"
+        raise PandoraError(f"--songs: {', '.join(missing)} not in {where}; it has "
                            f"{', '.join(first)} (or give a MIDI path/URL to plan it)")
     return [first[s] for s in songs if s in first]
 
@@ -260,6 +263,7 @@ def evaluate(
     oracle: str = "local",
     out_dir: str | Path | None = None,
     log: Callable[[str], None] | None = None,
+    split: str = ALL_SPLITS,
 ) -> dict:
     """Evaluates a trained run on the dataset's songs; writes eval.json and eval.md.
 
@@ -276,6 +280,7 @@ def evaluate(
         oracle: reward oracle kind for the composite reward terms ("local", "none", "http").
         out_dir: output folder (default ``<checkpoint>/eval``).
         log: optional progress messages.
+        split: evaluate the songs of this dataset split (train, val, test; all: every song).
 
     Returns:
         The eval.json content.
@@ -287,7 +292,7 @@ def evaluate(
                            "evaluate an absolute-action run (train it with --no-residual)")
     steps = int(ddim_steps or policy.config.ddim_steps)
     reader = open_shards(dataset)
-    episodes = select_episodes(reader, songs)
+    episodes = select_episodes(reader, songs, split)
     out = Path(out_dir) if out_dir is not None else Path(checkpoint) / EVAL_DIR
     rows = []
     with temp_midi_dir() as tmp:

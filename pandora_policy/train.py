@@ -39,7 +39,7 @@ from .data import (
     WindowDataset,
     fit_normalizer,
     open_shards,
-    split_episodes,
+    training_episodes,
 )
 from .policy import CONFIG_FILE, EMA, DiffusionPolicy, PolicyConfig, save_policy
 
@@ -71,6 +71,7 @@ class TrainConfig:
     device: str = "auto"
     max_steps: int | None = None
     val_fraction: float = 0.1
+    split: str = "all"  # dataset split to train on (train, val, test; all: every episode)
     cache_frames: int = DEFAULT_CACHE_FRAMES
     num_workers: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
@@ -223,7 +224,7 @@ def train(
     pcfg = pcfg or PolicyConfig()
 
     reader = open_shards(cfg.dataset)
-    train_eps, val_eps = split_episodes(reader.num_episodes, cfg.val_fraction, cfg.seed)
+    train_eps, val_eps = training_episodes(reader, cfg.split, cfg.val_fraction, cfg.seed)
     norm = fit_normalizer(reader, train_eps, pcfg.residual, pcfg.use_fingertips)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     policy = DiffusionPolicy(pcfg, norm).to(device)

@@ -17,7 +17,7 @@ from pandora_data import schema, shards
 from pandora_data.errors import PandoraError
 from pandora_data.manifest import Song
 from pandora_data.schema import EpisodeMeta
-from pandora_data.tables import read_table, write_table
+from pandora_data.tables import write_table
 from pandora_data.workdir import SongDir
 
 LENGTHS = (30, 45, 20, 50, 35)
@@ -79,9 +79,17 @@ def test_schema_round_trip(tmp_path, eps):
         np.testing.assert_array_equal(back[name], cols[name])
     assert back["episode_index"].tolist() == [0] * len(back["index"])
     assert back["index"].tolist() == list(range(len(back["index"])))
-    # The data files are also readable as plain pandora tables (shapes in the schema metadata).
-    t, _ = read_table(out / "data/chunk-000/file-000.parquet", columns=["observation.goal"])
-    assert t["observation.goal"].shape == cols["observation.goal"].shape
+    # 2-D features are nested lists (LeRobot's Array2D), 1-D fixed lists, scalars plain columns.
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    goal = table.schema.field("observation.goal").type
+    assert pa.types.is_fixed_size_list(goal) and goal.list_size == schema.N_STEPS_LOOKAHEAD + 1
+    assert goal.value_type.list_size == schema.GOAL_DIM
+    assert goal.value_type.value_type == pa.float32()
+    row = table.column("observation.fingertips")[3].as_py()
+    assert len(row) == schema.NUM_FINGERS and all(len(xyz) == 3 for xyz in row)
+    np.testing.assert_array_equal(np.array(row, np.float32), cols["observation.fingertips"][3])
+    assert table.schema.field("action").type == pa.list_(pa.float32(), schema.ACTION_DIM)
+    assert table.schema.field("timestamp").type == pa.float32()
     assert shards.validate(out) == []
 
 
@@ -116,6 +124,11 @@ def test_writer_reader_many_files(multi, eps):
         np.testing.assert_array_equal(s["max"], allv.max(0).astype(np.float32))
         assert s["count"] == sum(LENGTHS)
     assert "timestamp" not in r.stats  # index features carry no stats (schema stats=False)
+    # Quantiles as LeRobot aggregates them: per-episode quantiles weighted by episode length.
+    q = sum(len(c["action"]) * np.quantile(c["action"].astype(np.float64), 0.9, axis=0)
+            for c, _ in eps) / sum(LENGTHS)
+    np.testing.assert_allclose(r.stats["action"]["q90"], q, rtol=1e-5, atol=1e-6)
+    assert r.stats["observation.goal"]["q01"].shape == schema.FEATURES["observation.goal"].shape
     wins = list(r.windows([1, 2], horizon=16, columns=["action"], stride=4))
     assert len(wins) == len(range(0, 45 - 15, 4)) + len(range(0, 20 - 15, 4))
     np.testing.assert_array_equal(wins[0]["action"], eps[1][0]["action"][:16])
@@ -193,10 +206,33 @@ def _nan(t: pa.Table) -> pa.Table:
 
 def _inf_goal(t: pa.Table) -> pa.Table:
     col = t.column("observation.goal").combine_chunks()
-    flat = col.flatten().to_numpy().copy()
+    flat = col.flatten().flatten().to_numpy().copy()
     flat[-1] = np.inf
+    rows = pa.FixedSizeListArray.from_arrays(pa.array(flat), col.type.value_type.list_size)
     return _set_column(t, "observation.goal",
-                       pa.FixedSizeListArray.from_arrays(pa.array(flat), col.type.list_size))
+                       pa.FixedSizeListArray.from_arrays(rows, col.type.list_size))
+
+
+def _flat_goal(t: pa.Table) -> pa.Table:
+    """The goal stored flattened (979 floats per row), as shards before LeRobot's Array2D."""
+    col = t.column("observation.goal").combine_chunks()
+    flat = col.flatten().flatten()
+    return _set_column(t, "observation.goal",
+                       pa.FixedSizeListArray.from_arrays(flat, len(flat) // len(col)))
+
+
+def _tasks_without_index(root: Path) -> None:
+    p = root / shards.TASKS_PATH
+    t = pq.read_table(p)
+    pq.write_table(t.replace_schema_metadata(None), p)
+
+
+def _absolute_midi(root: Path) -> None:
+    p = root / shards.EPISODES_PATH
+    t = pq.read_table(p)
+    meta = [json.dumps({**json.loads(m), "midi_path": "/home/me/work/song/aligned.mid"})
+            for m in t.column("meta").to_pylist()]
+    pq.write_table(_set_column(t, "meta", pa.array(meta)), p)
 
 
 def _wrong_width(t: pa.Table) -> pa.Table:
@@ -257,6 +293,14 @@ CORRUPTIONS = {
     "broken frame_index": (lambda r: _rewrite_data(r, _broken_frame_index), "'frame_index'"),
     "NaN": (lambda r: _rewrite_data(r, _nan), "'observation.state' has NaN/inf"),
     "inf": (lambda r: _rewrite_data(r, _inf_goal), "'observation.goal' has NaN/inf"),
+    "goal flattened": (lambda r: _rewrite_data(r, _flat_goal),
+                       "'observation.goal' stored as float32 x979, expected float32 x11 x89"),
+    "names missing": (_edit_json(shards.INFO_PATH, lambda d: d["features"]["action"]
+                                 .update(names=None)), "'action' names differ"),
+    "tasks not indexed": (_tasks_without_index, "not the pandas index"),
+    "absolute path": (_absolute_midi, "absolute path(s) in meta.midi_path"),
+    "splits wrong": (_edit_json(shards.INFO_PATH, lambda d: d.update(splits={"train": "0:2"})),
+                     "the episodes' splits give"),
     "wrong shape in data": (lambda r: _rewrite_data(r, _wrong_width),
                             "'observation.state' stored as"),
     "wrong shape in info": (_edit_json(shards.INFO_PATH, lambda d: d["features"]["action"]
@@ -374,7 +418,6 @@ def test_build_from_workdir(tmp_path):
     assert m["song_id"] == "piece-1" and m["license"] == "CC0" and m["length"] == 9
     assert m["meta"]["episode"] == {"fps": schema.CONTROL_RATE_HZ, "n": 9}
     assert base64.b64decode(m["meta"][shards.ALIGNED_MIDI_B64_KEY]) == midi_bytes
-    assert Path(m["meta"][shards.MIDI_PATH_KEY]).read_bytes() == midi_bytes
     assert shards.ALIGNED_MIDI_B64_KEY not in r.episode_meta(0)["meta"]  # piece-0 has none
     np.testing.assert_array_equal(r.episode(1)["action"], make_episode(9, seed=11)["action"])
 
