@@ -162,14 +162,32 @@ def main() -> int:
     ap.add_argument("--repo-id", default="local/pandora")
     args = ap.parse_args()
     root = args.shards.resolve()
+    if not (root / "meta" / "info.json").is_file():
+        print(f"lerobot_check: {root} is not a shards folder (no meta/info.json)")
+        return 1
     c = Checks()
     t0 = time.perf_counter()
-    meta = LeRobotDatasetMetadata(args.repo_id, root=root)
+    try:
+        run_checks(args.repo_id, root, c)
+    except Exception as e:  # noqa: BLE001  (any LeRobot failure to load is the finding)
+        cause = f" (cause: {type(e.__cause__).__name__}: {e.__cause__})" if e.__cause__ else ""
+        c.expect(False, f"LeRobot raised {type(e).__name__}: {e}{cause}")
+    dt = time.perf_counter() - t0
+    if c.failures:
+        print(f"lerobot_check: {len(c.failures)} check(s) failed ({dt:.1f} s)")
+        return 1
+    print(f"lerobot_check: LeRobot loads {root.name}: all checks passed ({dt:.1f} s)")
+    return 0
+
+
+def run_checks(repo_id: str, root: Path, c: Checks) -> None:
+    """Every check, in order; a LeRobot exception propagates to :func:`main`."""
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
     splits = check_meta(meta, c)
     print(f"meta: {meta.total_episodes} episodes, {meta.total_frames} frames, fps {meta.fps}, "
           f"{len(meta.tasks)} tasks, splits {meta.info.get('splits')}", flush=True)
 
-    ds = LeRobotDataset(args.repo_id, root=root)
+    ds = LeRobotDataset(repo_id, root=root)
     item = ds[0]
     print("frame 0: " + ", ".join(f"{k} {tuple(v.shape)}" for k, v in item.items()
                                   if hasattr(v, "shape") and k not in INDEX_FEATURES)
@@ -181,14 +199,14 @@ def main() -> int:
     fps = meta.fps
     delta = {ACTION: [k / fps for k in range(N_FUTURE_ACTIONS)],
              STATE: [k / fps for k in range(-N_PAST_STATES + 1, 1)]}
-    wds = LeRobotDataset(args.repo_id, root=root, delta_timestamps=delta)
+    wds = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
     if frames:
         check_windows(wds, frames, c)
     print(f"delta_timestamps: {len(wds)} frames iterated ({N_FUTURE_ACTIONS} future actions, "
           f"{N_PAST_STATES} states)", flush=True)
 
     for split, eps in splits.items():
-        sub = LeRobotDataset(args.repo_id, root=root, episodes=list(eps))
+        sub = LeRobotDataset(repo_id, root=root, episodes=list(eps))
         want = int(sum(meta.episodes[e]["length"] for e in eps))
         got_eps = sorted({int(x) for x in sub.hf_dataset["episode_index"]})
         c.expect(len(sub) == want and got_eps == list(eps),
@@ -196,12 +214,6 @@ def main() -> int:
                  f"{list(eps)}")
         print(f"split {split}: episodes {eps.start}..{eps.stop - 1}, {len(sub)} frames", flush=True)
 
-    dt = time.perf_counter() - t0
-    if c.failures:
-        print(f"lerobot_check: {len(c.failures)} check(s) failed ({dt:.1f} s)")
-        return 1
-    print(f"lerobot_check: LeRobot loads {root.name}: all checks passed ({dt:.1f} s)")
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Shard bytes do not depend on the executor: in-process, --jobs 2, and Ray give identical files."""
+"""Shard bytes do not depend on the executor or the work dir: in-process, --jobs 2, and Ray give
+identical files."""
 
 from __future__ import annotations
 
@@ -27,8 +28,10 @@ def _midi(path: Path, transpose: int) -> Path:
 
 
 def _data_digests(root: Path) -> dict[str, str]:
+    # Every file, meta/ included: the runs use different work dirs, and no shard file may
+    # depend on where it was built.
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted((root / "data").rglob("*.parquet"))}
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.slow
