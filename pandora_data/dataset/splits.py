@@ -11,8 +11,7 @@ gives as LeRobot does: ``{"train": "0:8", "val": "8:9", "test": "9:10"}`` (empty
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Sequence
-from typing import TypeVar
+from collections.abc import Sequence
 
 from pandora_data.errors import PandoraError
 
@@ -20,8 +19,6 @@ SPLITS = ("train", "val", "test")  # write order
 FRACTIONS = (0.8, 0.1, 0.1)  # expected share of songs per split
 ALL = "all"  # the selector for every episode, whatever its split
 _HASH_BYTES = 8
-
-T = TypeVar("T")
 
 
 def split_of(song_id: str) -> str:
@@ -36,12 +33,6 @@ def split_of(song_id: str) -> str:
     return SPLITS[-1]
 
 
-def ordered(items: Sequence[T], song_id: Callable[[T], str]) -> list[T]:
-    """``items`` in write order: by split (train, val, test), stably."""
-    rank = {name: k for k, name in enumerate(SPLITS)}
-    return sorted(items, key=lambda it: rank[split_of(song_id(it))])
-
-
 def ranges(splits: Sequence[str]) -> dict[str, str]:
     """info.json ``splits`` of episodes whose splits are ``splits`` (in episode order).
 
@@ -53,8 +44,7 @@ def ranges(splits: Sequence[str]) -> dict[str, str]:
     for name in SPLITS:
         n = sum(1 for s in splits if s == name)
         if n and any(s != name for s in splits[start:start + n]):
-            raise PandoraError(f"episodes are not ordered by split ({', '.join(SPLITS)}); "
-                               "order them with pandora_data.dataset.splits.ordered")
+            raise PandoraError(f"episodes are not ordered by split ({', '.join(SPLITS)})")
         if n:
             out[name] = f"{start}:{start + n}"
         start += n

@@ -35,6 +35,7 @@ from pandora_data.workdir import SongDir, dumps_json, json_default
 
 _TIMESTAMP_TOL_S = 1e-3  # timestamp vs frame_index / fps; float32 keeps ~0.25 ms at one hour
 _COMMAND_LINE_MANIFEST = "<command line>"  # Song.manifest of songs given on the command line
+_SPOOL_DIR = ".spool"  # in the temporary build folder: val/test episodes waiting their turn
 
 
 def stats_shapes(features: dict[str, dict]) -> dict[str, tuple[int, ...]]:
@@ -155,8 +156,9 @@ def write_dataset(
     """Writes episodes as a LeRobot v3 dataset at ``out``, streaming one episode at a time.
 
     Episodes are written in split order (:mod:`pandora_data.dataset.splits`: train, val, test,
-    each in the order given): a sequence is reordered here; an iterator must already come in
-    that order (:func:`build_from_workdir` orders its songs with :func:`splits.ordered`).
+    each in the order given), whatever order they come in: train episodes are written as they
+    arrive, val and test ones wait in a spool file each (uncompressed ``.npz`` in the temporary
+    folder) until the end, so memory stays bounded by one episode.
 
     Args:
         episodes: (columns, meta) pairs; columns hold :data:`schema.EPISODE_COLUMNS` shaped
@@ -173,25 +175,47 @@ def write_dataset(
 
     Raises:
         PandoraError: an episode breaks the schema (names the song and column), its meta holds
-            an absolute path, an iterator is not in split order, no episodes, or ``out`` is
-            something other than a shards folder.
+            an absolute path, no episodes, or ``out`` is something other than a shards folder.
     """
     out = Path(out)
     if max_file_bytes <= 0 or chunk_size <= 0:
         raise PandoraError("max_file_bytes and chunk_size must be positive")
-    if isinstance(episodes, Sequence):
-        episodes = splits.ordered(episodes, lambda e: e[1].song_id)
     _check_out(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}-", dir=out.parent))
     try:
-        summary = _write_into(tmp, episodes, max_file_bytes, chunk_size)
+        spool = tmp / _SPOOL_DIR
+        spool.mkdir()
+        summary = _write_into(tmp, _in_split_order(episodes, spool), max_file_bytes, chunk_size)
+        shutil.rmtree(spool)
         _swap_into_place(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     summary["path"] = str(out)
     return summary
+
+
+def _in_split_order(episodes: Iterable[tuple[dict[str, np.ndarray], EpisodeMeta]], spool: Path
+                    ) -> Iterator[tuple[dict[str, np.ndarray], EpisodeMeta]]:
+    """``episodes`` train first, then val, then test (each in arrival order); the later splits
+    wait on disk in ``spool``, one file per episode."""
+    first, *later = splits.SPLITS
+    waiting: dict[str, list[tuple[Path, EpisodeMeta]]] = {name: [] for name in later}
+    for k, (cols, meta) in enumerate(episodes):
+        split = splits.split_of(meta.song_id)
+        if split == first:
+            yield cols, meta
+            continue
+        path = spool / f"{k}.npz"
+        np.savez(path, **{name: np.asarray(arr) for name, arr in cols.items()})
+        waiting[split].append((path, meta))
+    for name in later:
+        for path, meta in waiting[name]:
+            with np.load(path) as z:
+                cols = {key: z[key] for key in z.files}
+            path.unlink()
+            yield cols, meta
 
 
 def _episode_row(ep: int, meta: EpisodeMeta, task: str, n: int, index: int, split: str,
@@ -226,10 +250,6 @@ def _write_into(root: Path, episodes: Iterable[tuple[dict[str, np.ndarray], Epis
     try:
         for ep, (cols, meta) in enumerate(episodes):
             split = splits.split_of(meta.song_id)
-            if rows and splits.SPLITS.index(split) < splits.SPLITS.index(rows[-1]["split"]):
-                raise PandoraError(f"song {meta.song_id!r} ({split}) comes after a "
-                                   f"{rows[-1]['split']} song: episodes must come in split "
-                                   f"order {', '.join(splits.SPLITS)} (splits.ordered)")
             arrays, n = _checked_episode(cols, meta, fps)
             task = meta.task or meta.song_id
             task_index = tasks.setdefault(task, len(tasks))
@@ -314,7 +334,6 @@ def build_from_workdir(songs: Sequence[Song], workdir: Path | str, out: Path | s
 
     if not songs:
         raise PandoraError("no songs to build shards from")
-    songs = splits.ordered(songs, lambda s: s.id)
     paths = []
     for song in songs:
         p = SongDir.of(workdir, song.id).episode

@@ -166,12 +166,19 @@ def test_splits_are_contiguous_episode_ranges(mixed):
         np.testing.assert_array_equal(r.episode(i)["action"], given[sid]["action"])
 
 
-def test_missing_split_and_unordered_stream_are_user_errors(tmp_path):
+def test_a_stream_in_any_order_is_written_in_split_order(tmp_path, mixed):
+    out = tmp_path / "streamed"
+    shards.write_dataset(iter(_episodes(IDS)), out, max_file_bytes=1)
+    assert not list(out.rglob("*.npz")) and not (out / ".spool").exists()
+    for rel in (shards.STATS_PATH, shards.TASKS_PATH):  # same episodes, same order
+        assert (out / rel).read_bytes() == (mixed / rel).read_bytes()
+    assert shards.ShardReader(out).song_ids() == shards.ShardReader(mixed).song_ids()
+    assert shards.validate(out) == []
+
+
+def test_a_missing_split_is_a_user_error(tmp_path):
     out = tmp_path / "train-only"
     shards.write_dataset(_episodes(["song-0", "song-1"]), out)
     assert json.loads((out / shards.INFO_PATH).read_text())["splits"] == {"train": "0:2"}
     with pytest.raises(PandoraError, match="no 'test' episodes; its splits are train"):
         shards.ShardReader(out).split_episodes("test")
-    with pytest.raises(PandoraError, match="split order"):
-        shards.write_dataset(iter(_episodes(["song-8", "song-0"])), tmp_path / "bad")
-    assert not (tmp_path / "bad").exists()
