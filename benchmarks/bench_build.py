@@ -114,14 +114,18 @@ def main() -> None:
         summary = shards.build_from_workdir(ok, args.workdir, args.out) if ok else {}
         problems = shards.validate(args.out) if ok else ["no song built"]
     wall = time.perf_counter() - t0
+    # Only songs this run retargeted count (a resumed run skips the finished ones).
+    fresh = [s for s, r in zip(songs, results, strict=True)
+             if r.ok and not r.reports.get("retarget", {}).get("skipped")]
     music_s = sum(len(read_table(SongDir.of(args.workdir, s.id).episode)[0]["action"])
-                  for s in ok) * CONTROL_TIMESTEP_S
+                  for s in fresh) * CONTROL_TIMESTEP_S
     for r in results:
         if not r.ok:
             print(f"FAILED {r.song}: {r.error}")
-    print(f"songs: {len(ok)} ok, {len(results) - len(ok)} failed of {len(songs)}; "
+    print(f"songs: {len(ok)} ok ({len(fresh)} built now, the rest skipped as finished), "
+          f"{len(results) - len(ok)} failed of {len(songs)}; "
           f"executor {args.executor}, jobs {args.jobs}, options {json.dumps(options)}")
-    print(f"music: {music_s:.1f} s; wall: {wall:.1f} s (stages {built_s:.1f} s, shards "
+    print(f"music built now: {music_s:.1f} s; wall: {wall:.1f} s (stages {built_s:.1f} s, shards "
           f"{wall - built_s:.1f} s); shards {'valid' if not problems else problems[:3]}")
     print(f"throughput: {music_s / wall:.3f} s of music per wall s, "
           f"{music_s / wall / cores:.3f} per core ({cores} cores)")

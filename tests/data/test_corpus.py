@@ -75,3 +75,11 @@ def test_corpus_verb_writes_a_manifest(tmp_path: Path) -> None:
     assert all("public domain" in s.license and "music21" in s.source for s in songs)
     res = CliRunner().invoke(app, ["corpus", "nope", "--out", str(out)])
     assert res.exit_code != 0 and "unknown corpus collection" in res.output
+
+
+def test_piano_collection_maps_staves_to_hands() -> None:
+    pieces = corpus.collection("piano")
+    assert [p.path for p in pieces] == list(corpus.PIANO_PIECES)
+    notes, info = corpus.piece_notes("music21:schoenberg/opus19/movement6")
+    assert set(info["hands"]) == {"right", "left"} and info["notes"] == len(notes) > 0
+    assert notes[notes[:, 3] == 0, 0].mean() > notes[notes[:, 3] == 1, 0].mean()
