@@ -81,7 +81,8 @@ def train(
     val_fraction: float = typer.Option(0.1, help="Share of episodes held out for validation."),
     split: str = typer.Option("all", help="Dataset split to train on: train, val, test or all."),
     ddim_steps: int = typer.Option(10, help="Default DDIM steps stored in the checkpoint."),
-    prediction: str = typer.Option("epsilon", help="Model output: epsilon (noise) or sample (x0)."),
+    prediction: str = typer.Option("sample", help="Model output: sample (x0, learns on CPU "
+                                   "schedules) or epsilon (noise)."),
     threads: int | None = typer.Option(None, help="torch CPU threads."),
     progress: bool = typer.Option(True, help="Show the progress bar."),
 ) -> None:

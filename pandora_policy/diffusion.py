@@ -76,8 +76,8 @@ def ddpm_loss(
     prediction: str = "epsilon",
 ) -> torch.Tensor:
     """DDPM MSE: ``model(x_t, t)`` should recover the noise added to ``x0`` (epsilon prediction)
-    or ``x0`` itself (sample prediction, an ablation: it needs no identity path through the net
-    and so converges faster on short CPU schedules).
+    or ``x0`` itself (sample prediction, ``pandora train``'s default: it needs no identity path
+    through the net and so learns far faster on short CPU schedules).
 
     Args:
         model: maps (noisy sample (B, ...), steps (B,)) to predicted noise of the same shape.

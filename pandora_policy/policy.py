@@ -48,7 +48,9 @@ class PolicyConfig:
     num_train_steps: int = 100
     ddim_steps: int = 10
     ddim_eta: float = 0.0
-    prediction: str = "epsilon"  # the issue's default; "sample" (x0) is an ablation
+    # x0 ("sample") prediction: on CPU schedules (hundreds to a few thousand steps) epsilon
+    # prediction has not learnt the residual yet (README, "Choosing the prediction").
+    prediction: str = "sample"
     residual: bool = True
     use_fingertips: bool = False
     action_dim: int = ACTION_DIM
@@ -103,7 +105,8 @@ class DiffusionPolicy(nn.Module):
         generator: torch.Generator | None = None,
         reduction: str = "mean",
     ) -> torch.Tensor:
-        """DDPM epsilon loss on normalised ``target`` (B, Tp, A) given ``cond`` (B, C)."""
+        """DDPM denoising loss (epsilon or x0 target, per the config) on normalised ``target``
+        (B, Tp, A) given ``cond`` (B, C)."""
         cond_enc = self.unet.encode_cond(cond)
 
         def model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

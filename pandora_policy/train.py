@@ -164,7 +164,7 @@ def _save_curve(log: dict, path: Path) -> None:
     if val:
         ax.plot([r["step"] for r in val], [r["val_loss"] for r in val], "o-", label="val (EMA)")
     ax.set_xlabel("optimiser step")
-    ax.set_ylabel("DDPM epsilon MSE")
+    ax.set_ylabel("denoising MSE")
     ax.set_yscale("log")
     ax.legend()
     ax.grid(alpha=0.3)
