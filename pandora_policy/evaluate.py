@@ -415,6 +415,14 @@ def _evaluate_items(checkpoint: str, dataset: str, items: Sequence[int | str], s
     return rows
 
 
+def _worker_log(msg: str) -> None:
+    """Progress of a ``--jobs`` worker: one line on stderr (module-level, so it pickles)."""
+    import os
+    import sys
+
+    print(f"[eval worker {os.getpid()}] {msg}", file=sys.stderr, flush=True)
+
+
 def _evaluate_parallel(jobs: int, items: list[int | str], kwargs: dict,
                        say: Callable[[str], None]) -> list[dict]:
     """Songs split round-robin over ``jobs`` worker processes; rows in ``items``' order."""
@@ -424,7 +432,8 @@ def _evaluate_parallel(jobs: int, items: list[int | str], kwargs: dict,
     groups = [items[g::jobs] for g in range(jobs) if items[g::jobs]]
     say(f"evaluating {len(items)} song(s) in {len(groups)} processes")
     with ProcessPoolExecutor(len(groups), mp_context=mp.get_context("spawn")) as pool:
-        futs = [pool.submit(_evaluate_items, items=g, threads=1, **kwargs) for g in groups]
+        futs = [pool.submit(_evaluate_items, items=g, threads=1, log=_worker_log, **kwargs)
+                for g in groups]
         parts = [f.result() for f in futs]
     by_item: dict[Any, dict] = {}
     for g, rows in zip(groups, parts, strict=True):
