@@ -48,9 +48,14 @@ ENV_BASE_URL = "PANDORA_LLM_BASE_URL"
 ENV_MODEL = "PANDORA_LLM_MODEL"
 ENV_API_KEY = "PANDORA_LLM_API_KEY"
 ENV_CACHE = "PANDORA_LLM_CACHE"
+ENV_DEADLINE = "PANDORA_LLM_DEADLINE_S"
 _DEFAULT_CACHE = Path.home() / ".cache" / "pandora" / "llm"
 _DEFAULT_TIMEOUT_S = 30.0
 _DEFAULT_RETRIES = 3  # attempts after the first
+# Total time one score may take across all attempts and waits (s): a server that accepts and
+# never answers must not cost retries x timeout.
+_DEFAULT_DEADLINE_S = 45.0
+_MIN_ATTEMPT_S = 0.05  # an attempt with less time than this left is not started
 _DEFAULT_BACKOFF_S = 0.5  # first retry delay; doubles each retry
 _MAX_BACKOFF_S = 30.0  # cap on any wait, Retry-After included
 _DEFAULT_CONCURRENCY = 4
@@ -229,6 +234,8 @@ class HttpOracle(Oracle):
         max_backoff_s: cap on any wait (s), Retry-After included.
         max_concurrency: requests in flight at once (threads share one semaphore).
         temperature: sampling temperature (0 for repeatable judgments).
+        deadline_s: total time (s) one score may take, all attempts and waits together; each
+            attempt's timeout is cut to what is left.
     """
 
     def __init__(
@@ -243,6 +250,7 @@ class HttpOracle(Oracle):
         max_backoff_s: float = _MAX_BACKOFF_S,
         max_concurrency: int = _DEFAULT_CONCURRENCY,
         temperature: float = 0.0,
+        deadline_s: float = _DEFAULT_DEADLINE_S,
     ):
         import httpx
 
@@ -261,6 +269,9 @@ class HttpOracle(Oracle):
         self.max_backoff_s = max_backoff_s
         self.max_concurrency = max(1, max_concurrency)
         self.temperature = temperature
+        if not deadline_s > 0:  # also rejects NaN
+            raise OracleError(f"HTTP oracle deadline_s={deadline_s!r}: give a positive time (s)")
+        self.deadline_s = float(deadline_s)
         self._sem = threading.Semaphore(self.max_concurrency)
         self._lock = threading.Lock()
         self.requests = 0  # HTTP requests sent (all attempts)
@@ -269,8 +280,15 @@ class HttpOracle(Oracle):
 
     @classmethod
     def from_env(cls, **kwargs) -> HttpOracle:
-        """Build from ``PANDORA_LLM_BASE_URL`` / ``_MODEL`` / ``_API_KEY`` (kwargs override)."""
+        """Build from ``PANDORA_LLM_BASE_URL`` / ``_MODEL`` / ``_API_KEY`` / ``_DEADLINE_S``
+        (kwargs override)."""
         kwargs.setdefault("base_url", os.environ.get(ENV_BASE_URL, ""))
+        if os.environ.get(ENV_DEADLINE):
+            try:
+                kwargs.setdefault("deadline_s", float(os.environ[ENV_DEADLINE]))
+            except ValueError:
+                raise OracleError(f"{ENV_DEADLINE}={os.environ[ENV_DEADLINE]!r}: give a number "
+                                  "of seconds") from None
         kwargs.setdefault("model", os.environ.get(ENV_MODEL, ""))
         kwargs.setdefault("api_key", os.environ.get(ENV_API_KEY) or None)
         return cls(**kwargs)
@@ -333,11 +351,11 @@ class HttpOracle(Oracle):
         with ThreadPoolExecutor(max_workers=self.max_concurrency) as pool:
             return list(pool.map(self.score, summaries))
 
-    def _wait(self, attempt: int, retry_after: float | None) -> None:
+    def _wait(self, attempt: int, retry_after: float | None, left_s: float) -> None:
         delay = self.backoff_s * (2**attempt)
         if retry_after is not None:
             delay = max(delay, retry_after)
-        time.sleep(min(delay, self.max_backoff_s))
+        time.sleep(max(0.0, min(delay, self.max_backoff_s, left_s)))
 
     def _request(self, summary: HandSummary) -> OracleScore:
         import httpx
@@ -348,15 +366,23 @@ class HttpOracle(Oracle):
             headers["Authorization"] = f"Bearer {self.api_key}"
         body = self.request_body(summary)
         last = "no attempt made"
+        end = time.monotonic() + self.deadline_s
+        attempts = 0
         for attempt in range(self.max_retries + 1):
             retry_after = None
             try:
                 with self._sem:
+                    left = end - time.monotonic()
+                    if left < _MIN_ATTEMPT_S:
+                        break
                     with self._lock:
                         self.requests += 1
-                    resp = self._client.post(url, json=body, headers=headers)
+                    attempts += 1
+                    per_try = min(self.timeout_s, left)
+                    resp = self._client.post(url, json=body, headers=headers,
+                                             timeout=httpx.Timeout(per_try))
             except httpx.TimeoutException:
-                last = f"timed out after {self.timeout_s:g} s"
+                last = f"timed out after {per_try:g} s"
             except httpx.TransportError as err:
                 last = f"connection failed ({type(err).__name__}: {err})"
             else:
@@ -375,10 +401,17 @@ class HttpOracle(Oracle):
                         f"{resp.text[:_BODY_EXCERPT]!r}; check {ENV_BASE_URL}, {ENV_MODEL} and "
                         f"{ENV_API_KEY}"
                     )
-            if attempt < self.max_retries:
-                self._wait(attempt, retry_after)
+            left = end - time.monotonic()
+            if attempt < self.max_retries and left >= _MIN_ATTEMPT_S:
+                self._wait(attempt, retry_after, left)
+        if end - time.monotonic() < _MIN_ATTEMPT_S:
+            raise OracleError(
+                f"LLM oracle {url} (model {self.model}) gave no score within its total deadline "
+                f"of {self.deadline_s:g} s ({attempts} attempt(s), last: {last}); check the "
+                "server or use --oracle local"
+            )
         raise OracleError(
-            f"LLM oracle {url} (model {self.model}) failed after {self.max_retries + 1} attempts: "
+            f"LLM oracle {url} (model {self.model}) failed after {attempts} attempts: "
             f"{last}; check the server or use --oracle local"
         )
 

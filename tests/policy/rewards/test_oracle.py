@@ -220,3 +220,50 @@ def test_local_critic_right_hand_style_follows_articulation():
     staccato = summarize_hand("right", target, _roll(onsets, length=1), DT)
     assert staccato.duration_ratio == pytest.approx(0.25)
     assert LocalCritic().score(legato).s_sty > LocalCritic().score(staccato).s_sty
+
+
+def test_silent_server_meets_the_total_deadline(tmp_path):
+    """A server that accepts and never answers costs the deadline, not retries x timeout."""
+    import socket
+
+    lsock = socket.socket()
+    lsock.bind(("127.0.0.1", 0))
+    lsock.listen(8)
+    held: list[socket.socket] = []
+    stop = threading.Event()
+
+    def accept() -> None:
+        lsock.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                held.append(lsock.accept()[0])  # read nothing, answer nothing
+            except OSError:
+                continue
+
+    th = threading.Thread(target=accept, daemon=True)
+    th.start()
+    try:
+        url = f"http://127.0.0.1:{lsock.getsockname()[1]}/v1"
+        orc = _oracle(url, tmp_path, timeout_s=30.0, max_retries=3, deadline_s=0.8)
+        t0 = time.monotonic()
+        with pytest.raises(OracleError, match=r"total deadline of 0.8 s"):
+            orc.score(_summary())
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        stop.set()
+        th.join()
+        for c in held:
+            c.close()
+        lsock.close()
+
+
+def test_deadline_from_env_and_bad_values(monkeypatch):
+    monkeypatch.setenv("PANDORA_LLM_BASE_URL", "http://127.0.0.1:9/v1")
+    monkeypatch.setenv("PANDORA_LLM_MODEL", "m")
+    monkeypatch.setenv("PANDORA_LLM_DEADLINE_S", "7.5")
+    assert make_oracle("http").deadline_s == 7.5
+    monkeypatch.setenv("PANDORA_LLM_DEADLINE_S", "soon")
+    with pytest.raises(OracleError, match="PANDORA_LLM_DEADLINE_S"):
+        make_oracle("http")
+    with pytest.raises(OracleError, match="deadline_s"):
+        HttpOracle("http://127.0.0.1:9/v1", "m", deadline_s=float("nan"))
