@@ -1,15 +1,46 @@
-"""Shared CLI plumbing: one console, and user errors as one red line with a non-zero exit."""
+"""Shared CLI plumbing for `pandora` and `pandora-data`: one console, one set of exit codes, and
+every failure as one line with no traceback.
+
+Exit codes (both console scripts):
+
+====  ===========================================================================================
+0     success (warnings, if any, were printed)
+1     the work ran but failed: some songs failed, ``validate`` found problems, or an internal
+      error (a bug: the line says how to get the traceback)
+2     user error: a bad argument, option, manifest, input file or output location; nothing ran
+130   interrupted (Ctrl-C / SIGINT): finished stages and checkpoints are kept, a re-run resumes
+====  ===========================================================================================
+
+Messages are printed without Rich markup (user text such as ``[songs.keyboard]`` or a path with
+brackets must print as written); only the fixed ``error:`` / ``ok`` prefixes are styled.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import os
+import shutil
+import tempfile
 import warnings
 from collections.abc import Iterator
+from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.text import Text
 
 console = Console(stderr=True, highlight=False)
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+DEBUG_ENV = "PANDORA_DEBUG"  # set to 1 to get the traceback of an internal error
+_MIB = 1 << 20
+# Errnos that mean "the user's environment", not a bug: full disk, no permission, bad path.
+_ENV_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR,
+               errno.EISDIR, errno.ENOENT, errno.EEXIST, errno.ENAMETOOLONG, errno.EMFILE}
 
 # Third-party import noise (GLFW without a display, pydub without ffmpeg) is not the user's concern.
 warnings.filterwarnings("ignore", module="glfw")
@@ -26,15 +57,122 @@ with warnings.catch_warnings():
         pass
 
 
+def say(message: str, prefix: str = "", style: str = "") -> None:
+    """Prints one line to stderr exactly as written (no markup), after an optional styled prefix."""
+    text = Text()
+    if prefix:
+        text.append(prefix, style=style)
+        text.append(" ")
+    text.append(str(message))
+    console.print(text, soft_wrap=True)
+
+
+def error_line(message: str) -> None:
+    say(message, "error:", "red")
+
+
+def warning_line(message: str) -> None:
+    say(message, "warning:", "yellow")
+
+
+def os_error_message(e: OSError) -> str:
+    """One line for an OSError on a user path: which path, what, and what to do."""
+    path = e.filename or ""
+    what = e.strerror or str(e)
+    where = f"{path}: " if path else ""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        fix = "free some space or write somewhere else (-w / --out)"
+    elif e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        fix = "choose a folder you can write (-w / --out) or fix its permissions"
+    elif e.errno == errno.ENOTDIR:
+        fix = "a part of this path is a file, not a folder; choose another path"
+    else:
+        fix = "check the path"
+    return f"{where}{what}; {fix}"
+
+
 @contextlib.contextmanager
-def fail_on_user_error(exit_code: int = 2, also: tuple[type[Exception], ...] = ()
-                       ) -> Iterator[None]:
-    """Turns :class:`PandoraError` (and ``also``) into ``error: <message>`` and ``exit_code``,
-    no traceback."""
-    from pandora_data.errors import PandoraError
+def fail_on_user_error(exit_code: int = EXIT_USER_ERROR,
+                       also: tuple[type[Exception], ...] = ()) -> Iterator[None]:
+    """Turns failures into one line and an exit code, never a traceback.
+
+    :class:`PandoraError` (and ``also``) and environment OSErrors (full disk, no permission) exit
+    ``exit_code`` (default 2, user error); any other exception is an internal error (exit 1, the
+    line says to set ``PANDORA_DEBUG=1`` for the traceback); Ctrl-C exits 130 with a line saying
+    what was interrupted.
+    """
+    from pandora_data.errors import Interrupted, PandoraError
 
     try:
         yield
+    except typer.Exit:
+        raise
     except (PandoraError, *also) as e:
-        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        error_line(str(e))
         raise typer.Exit(exit_code) from None
+    except KeyboardInterrupt as e:
+        where = f" ({e.where})" if isinstance(e, Interrupted) and e.where else ""
+        error_line(f"interrupted{where}; finished work is kept: re-run the same command to "
+                   "resume")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    except OSError as e:
+        if e.errno not in _ENV_ERRNOS or os.environ.get(DEBUG_ENV):
+            if os.environ.get(DEBUG_ENV):
+                raise
+            error_line(f"internal error {type(e).__name__}: {e}; re-run with {DEBUG_ENV}=1 for "
+                       "the traceback and report it")
+            raise typer.Exit(EXIT_FAILED) from None
+        error_line(os_error_message(e))
+        raise typer.Exit(exit_code) from None
+    except Exception as e:  # noqa: BLE001 - the last line of defence: no traceback for users
+        if os.environ.get(DEBUG_ENV):
+            raise
+        error_line(f"internal error {type(e).__name__}: {e}; re-run with {DEBUG_ENV}=1 for the "
+                   "traceback and report it")
+        raise typer.Exit(EXIT_FAILED) from None
+
+
+def check_output(path: Path | str, option: str, need_mib: float = 0.0, folder: bool = True
+                 ) -> Path:
+    """Checks before any work that ``path`` can be created and written, with about ``need_mib``
+    MiB free; creates nothing.
+
+    Args:
+        path: the output folder (``folder``) or file.
+        option: the option that named it, for the message (e.g. ``"--out"``).
+        need_mib: rough free space needed (MiB); 0 skips the check.
+        folder: whether ``path`` is a folder (else a file: its parent must be a folder).
+
+    Raises:
+        PandoraError: one line naming the option, the path, what is wrong and how to fix it.
+    """
+    from pandora_data.errors import PandoraError
+
+    p = Path(path).expanduser()
+    absolute = p if p.is_absolute() else Path.cwd() / p
+    if p.exists():
+        if folder and not p.is_dir():
+            raise PandoraError(f"{option} {p}: is a file, not a folder; choose another {option}")
+        if not folder and p.is_dir():
+            raise PandoraError(f"{option} {p}: is a folder; give a file name, e.g. {p / 'x'}")
+    probe_dir = absolute if (folder and p.is_dir()) else absolute.parent
+    existing = probe_dir
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise PandoraError(f"{option} {p}: {existing} is a file, not a folder, so {p} cannot be "
+                           f"created; choose another {option}")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-probe-", dir=existing)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise PandoraError(f"{option} {p}: cannot write in {existing} ({e.strerror or e}); "
+                           f"choose a folder you can write for {option}") from None
+    if need_mib > 0:
+        free = shutil.disk_usage(existing).free / _MIB
+        if free < need_mib:
+            raise PandoraError(f"{option} {p}: only {free:.0f} MiB free on {existing}, about "
+                               f"{need_mib:.0f} MiB needed; free some space or choose another "
+                               f"{option}")
+    return p

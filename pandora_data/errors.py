@@ -13,3 +13,18 @@ class PandoraError(Exception):
 
 class StageError(PandoraError):
     """A stage could not produce its output for a song (bad video, no hands, no keyboard, ...)."""
+
+
+class SongBusy(StageError):
+    """Another process holds the song's work-dir lock (it is running stages for that song)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) during work; ``where`` says what was running (e.g. "song x, stage track").
+
+    A KeyboardInterrupt, so code that only knows that still sees the interrupt.
+    """
+
+    def __init__(self, where: str = "") -> None:
+        super().__init__(where)
+        self.where = where

@@ -5,7 +5,8 @@ A manifest is an array of ``[[songs]]`` tables; relative paths resolve against t
     [[songs]]
     id = "stan-1"                                    # [a-z0-9-]+, unique
     video = "https://www.youtube.com/watch?v=..."    # URL or path; omitted for a MIDI-only song
-    midi = "midi/stan-1.mid"                         # URL, path, or "robopianist:<name>"
+    midi = "midi/stan-1.mid"                         # URL, path, or "robopianist:<name>";
+                                                     # omitted for a video-only song
     offset_s = 0.0                                   # optional override of the automatic alignment
     source = "..."; license = "..."                  # provenance, copied into reports and shards
 
@@ -13,10 +14,14 @@ Optional per-song tables: ``[songs.keyboard]`` (calibration override: ``corners`
 pixels of the visible keyboard's front-left, front-right, back-right, back-left corners, and
 ``lowest_pitch``, the MIDI pitch of the leftmost fully visible white key) and ``transpose``
 (octaves to shift out-of-range MIDI pitches by). Unknown keys are errors so typos never pass silently.
+
+A song needs a MIDI, a video, or both. A video-only song (no ``midi``) runs the video stages
+(fetch, track, calibrate, depth) and ``view``; align and later stages need the MIDI and say so.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -32,6 +37,10 @@ _SONG_KEYS = {"id", "video", "midi", "offset_s", "source", "license", "keyboard"
               "task"}
 _KEYBOARD_KEYS = {"corners", "lowest_pitch"}
 _MAX_ABS_OFFSET_S = 3600.0
+_YOUTUBE_HOSTS = ("youtube.com", "www.youtube.com", "m.youtube.com", "music.youtube.com",
+                  "youtu.be", "www.youtube-nocookie.com", "youtube-nocookie.com")
+_ID_HASH_CHARS = 6
+_YOUTUBE_ID_RE = re.compile(r"^[A-Za-z0-9_-]{6,}$")
 
 
 @dataclass(frozen=True)
@@ -46,13 +55,14 @@ class Song:
 
     Attributes:
         id: unique id, ``[a-z0-9-]+``; names the work dir and the episode.
-        midi: URL, absolute path, or ``robopianist:<relative path in robopianist/music/data>``.
+        midi: URL, absolute path, or ``robopianist:<relative path in robopianist/music/data>``;
+            None for a video-only song (video stages only).
         video: URL or absolute path, or None for a MIDI-only song.
         offset_s: manual alignment override (video time of MIDI time 0, s), or None for automatic.
     """
 
     id: str
-    midi: str
+    midi: str | None
     video: str | None = None
     offset_s: float | None = None
     source: str = ""
@@ -66,6 +76,10 @@ class Song:
     @property
     def midi_only(self) -> bool:
         return self.video is None
+
+    @property
+    def has_midi(self) -> bool:
+        return self.midi is not None
 
     def provenance(self) -> dict[str, str]:
         return {"source": self.source, "license": self.license}
@@ -130,22 +144,31 @@ def _parse_song(path: Path, base: Path, raw: Any, label: str) -> Song:
     if not isinstance(sid, str) or not _ID_RE.match(sid):
         raise _err(path, label, "id", "missing or invalid; use lowercase letters, digits and '-'")
     midi = raw.get("midi")
-    if not isinstance(midi, str) or not midi.strip():
-        raise _err(path, label, "midi", "missing; give a MIDI path or URL")
-    midi = _resolve(base, midi)
-    if not is_url(midi) and not midi.startswith(ROBOPIANIST_SCHEME) and not Path(midi).exists():
-        raise _err(path, label, "midi", f"file not found: {midi}")
+    if midi is None and raw.get("video") is None:
+        raise _err(path, label, "midi", "missing; give a MIDI path or URL (or a video, for a "
+                   "video-only song)")
+    if midi is not None:
+        if not isinstance(midi, str) or not midi.strip():
+            raise _err(path, label, "midi", "must be a MIDI path or URL (or omitted for a "
+                       "video-only song)")
+        midi = _resolve(base, midi)
+        if (not is_url(midi) and not midi.startswith(ROBOPIANIST_SCHEME)
+                and not Path(midi).is_file()):
+            raise _err(path, label, "midi", f"file not found: {midi}")
     video = raw.get("video")
     if video is not None:
         if not isinstance(video, str) or not video.strip():
             raise _err(path, label, "video", "must be a URL or a path (or omitted for MIDI-only)")
         video = _resolve(base, video)
-        if not is_url(video) and not Path(video).exists():
+        if not is_url(video) and not Path(video).is_file():
             raise _err(path, label, "video", f"file not found: {video}")
     offset = raw.get("offset_s")
     if offset is not None:
         if isinstance(offset, bool) or not isinstance(offset, int | float):
             raise _err(path, label, "offset_s", "must be a number of seconds")
+        if not math.isfinite(offset):
+            raise _err(path, label, "offset_s", f"is {offset}; give a finite number of seconds "
+                       "(or omit it for automatic alignment)")
         if abs(offset) > _MAX_ABS_OFFSET_S:
             raise _err(path, label, "offset_s", f"|offset| > {_MAX_ABS_OFFSET_S:.0f} s is absurd")
         offset = float(offset)
@@ -174,10 +197,12 @@ def _parse_keyboard(path: Path, label: str, kb: Any) -> KeyboardOverride:
     ok = (
         isinstance(corners, list) and len(corners) == 4
         and all(isinstance(c, list) and len(c) == 2
-                and all(isinstance(v, int | float) for v in c) for c in corners)
+                and all(isinstance(v, int | float) and not isinstance(v, bool)
+                        and math.isfinite(v) for v in c) for c in corners)
     )
     if not ok:
-        raise _err(path, label, "keyboard.corners", "must be four [u, v] pixel pairs")
+        raise _err(path, label, "keyboard.corners", "must be four [u, v] pixel pairs (finite "
+                   "numbers), e.g. corners = [[10, 300], [630, 300], [630, 200], [10, 200]]")
     lp = kb.get("lowest_pitch")
     if isinstance(lp, bool) or not isinstance(lp, int) or not 21 <= lp <= 108:
         raise _err(path, label, "keyboard.lowest_pitch", "must be a MIDI pitch in 21..108")
@@ -187,24 +212,72 @@ def _parse_keyboard(path: Path, label: str, kb: Any) -> KeyboardOverride:
 def single(source: str, midi: str | None, song_id: str | None = None) -> list[Song]:
     """A one-song manifest from a URL/path given on the command line.
 
-    ``source`` may be a video (then ``midi`` is required) or a MIDI file (MIDI-only song).
+    ``source`` may be a video (with ``midi``, or without it for a video-only song) or a MIDI
+    file (a MIDI-only song). A YouTube URL's song id is its video id (see :func:`default_id`).
     """
     src = source if is_url(source) else str(Path(source).expanduser().resolve())
     lower = source.lower().split("?")[0]
     is_midi = lower.endswith((".mid", ".midi"))
     if not is_url(source) and not Path(src).exists():
         raise PandoraError(f"{source}: file not found; pass a manifest, a video or a MIDI path/URL")
+    if not is_url(source) and Path(src).is_dir():
+        raise PandoraError(f"{source}: is a folder; pass a manifest (.toml), a video or a MIDI "
+                           "file")
     if is_midi:
+        if midi is not None:
+            raise PandoraError(f"--midi {midi}: {source} is already a MIDI file; give a video "
+                               "as the target, or drop --midi")
         video, midi_s = None, src
     else:
-        if midi is None:
-            raise PandoraError(f"{source}: a video needs its MIDI; add --midi PATH_OR_URL")
         video = src
-        midi_s = midi if is_url(midi) else str(Path(midi).expanduser().resolve())
-        if not is_url(midi_s) and not Path(midi_s).exists():
-            raise PandoraError(f"--midi {midi}: file not found")
-    sid = song_id or _slug(Path(lower).stem or "song")
+        midi_s = None  # a video-only song: the video stages run, align needs --midi
+        if midi is not None:
+            midi_s = midi if is_url(midi) else str(Path(midi).expanduser().resolve())
+            if not is_url(midi_s) and not Path(midi_s).is_file():
+                raise PandoraError(f"--midi {midi}: file not found")
+    sid = song_id or default_id(source)
     return [Song(id=sid, midi=midi_s, video=video, manifest="<command line>")]
+
+
+def default_id(source: str) -> str:
+    """The song id for a single target: a YouTube URL's video id (so that two videos never share
+    a work dir), else the file name's stem."""
+    vid = youtube_id(source)
+    if vid is not None:
+        sid = "yt-" + _slug(vid)
+        if _slug(vid) != vid:  # ids are case-sensitive: keep ones differing in case apart
+            import hashlib
+
+            sid += "-" + hashlib.sha1(vid.encode()).hexdigest()[:_ID_HASH_CHARS]
+        return sid
+    if is_url(source):
+        from urllib.parse import urlsplit
+
+        stem = Path(urlsplit(source).path).stem
+        return _slug(stem or urlsplit(source).hostname or "song")
+    return _slug(Path(source.lower()).stem or "song")
+
+
+def youtube_id(url: str) -> str | None:
+    """The video id of a YouTube watch / short / embed / youtu.be URL, else None."""
+    from urllib.parse import parse_qs, urlsplit
+
+    if not is_url(url):
+        return None
+    u = urlsplit(url)
+    host = (u.hostname or "").lower()
+    if host not in _YOUTUBE_HOSTS:
+        return None
+    cand = None
+    if host == "youtu.be":
+        cand = u.path.strip("/").split("/")[0]
+    elif u.path.rstrip("/") == "/watch":
+        cand = (parse_qs(u.query).get("v") or [None])[0]
+    else:
+        parts = [p for p in u.path.split("/") if p]
+        if len(parts) >= 2 and parts[0] in ("shorts", "embed", "live", "v"):
+            cand = parts[1]
+    return cand if cand and _YOUTUBE_ID_RE.match(cand) else None
 
 
 def _slug(s: str) -> str:

@@ -6,6 +6,7 @@ import queue as queue_mod
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -72,6 +73,10 @@ class SongProgress:
                               visible=False)
         self._progress.advance(self._songs_task)
 
+    def running(self) -> dict[str, str]:
+        """Song id -> the stage it last started (songs seen so far)."""
+        return dict(self._stage)
+
     def drain(self) -> None:
         while True:
             try:
@@ -92,4 +97,4 @@ class SongProgress:
                 self._progress.reset(tid, total=total, description=desc)
             self._progress.advance(tid, advance)
         elif kind == "log":
-            self._progress.console.print(f"[dim]{song_id}[/dim] {text}")
+            self._progress.console.print(f"[dim]{song_id}[/dim] {escape(str(text))}")

@@ -8,20 +8,24 @@ last, after all outputs have been renamed into place, so it marks a finished sta
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import importlib
 import importlib.metadata
 import json
 import multiprocessing as mp
+import os
 import platform
+import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pandora_data.errors import PandoraError
+from pandora_data.errors import Interrupted, PandoraError, SongBusy
 from pandora_data.manifest import Song
 from pandora_data.workdir import SongDir, clean_temporaries, file_hash, text_hash, write_json
 
@@ -29,7 +33,10 @@ STAGE_ORDER: tuple[str, ...] = ("fetch", "track", "calibrate", "depth", "align",
 _VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopianist", "pretty_midi",
                      "librosa", "pyarrow", "av", "yt-dlp", "torch")
 REPORT_VERSION = 1
+MIDI_STAGES: tuple[str, ...] = ("align", "retarget")  # stages that need the song's MIDI
 _POLL_S = 0.2  # how often the parent refreshes progress from worker messages
+LOCK_NAME = ".lock"  # per song work dir; flock'ed while a process runs stages for the song
+_LOCK_POLL_S = 0.5  # how often a run waiting for a song's lock (option lock.wait_s) retries
 
 
 ProgressFn = Callable[[str, int | None, int], None]  # (description, total or None, advance)
@@ -130,10 +137,21 @@ def _same_inputs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
     return h(old.get("inputs", {})) == h(new)
 
 
+def needs_midi_error(song: Song, stage: str) -> PandoraError:
+    """The one line for a video-only song asked for a stage that needs its MIDI."""
+    where = f"its [[songs]] entry in {song.manifest}" if song.manifest.endswith(".toml") else \
+        "the command (--midi PATH_OR_URL)"
+    return PandoraError(f"song {song.id!r} has no MIDI: {stage} and later stages need one; add "
+                        f"midi = \"PATH_OR_URL\" to {where} (fetch, track, calibrate, depth and "
+                        "view work without it)")
+
+
 def run_stage(name: str, ctx: StageContext, force: bool = False) -> dict[str, Any]:
     """Runs one stage for one song unless its report shows identical inputs. Returns the report."""
     spec = load_stage(name)
     wd = ctx.wd
+    if name in MIDI_STAGES and not ctx.song.has_midi:
+        raise needs_midi_error(ctx.song, name)
     if not spec.applies(ctx.song):
         report = {"stage": name, "song": ctx.song.id, "status": "not-applicable",
                   "report_version": REPORT_VERSION}
@@ -170,6 +188,59 @@ def stages_through(last: str) -> list[str]:
     return list(STAGE_ORDER[: STAGE_ORDER.index(last) + 1])
 
 
+def _lock_holder(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text() or "{}")
+        return f"pid {info.get('pid', '?')} ({info.get('command', '?')})"
+    except (OSError, ValueError):
+        return "another process"
+
+
+@contextlib.contextmanager
+def song_lock(root: Path, song_id: str, wait_s: float = 0.0,
+              log: Callable[[str], None] = print) -> Iterator[None]:
+    """Holds an exclusive ``flock`` on ``root/.lock`` while a process runs a song's stages.
+
+    Two runs on one work dir would otherwise do the same work twice and delete each other's
+    temporaries. The lock file records the holder's pid and command for the message; the kernel
+    drops the lock when the holder exits, however it exits (a SIGKILL leaves no stale lock).
+
+    Args:
+        root: the song's work dir (created if missing).
+        wait_s: how long to wait for a busy lock (s); 0 fails at once.
+
+    Raises:
+        SongBusy: another process holds the lock (after ``wait_s``).
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + max(0.0, wait_s)
+        said = False
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                holder = _lock_holder(path)
+                if time.monotonic() >= deadline:
+                    raise SongBusy(
+                        f"song {song_id!r}: {root} is in use by {holder}; skipped: wait for that "
+                        "run to finish (or stop it) and re-run, or use another -w") from None
+                if not said:
+                    log(f"song {song_id}: waiting for {holder}, which holds {path}")
+                    said = True
+                time.sleep(_LOCK_POLL_S)
+        me = json.dumps({"pid": os.getpid(), "command": " ".join(
+            [Path(sys.argv[0]).name, *sys.argv[1:]])[:200]})
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, me.encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the flock
+
+
 @dataclass
 class SongResult:
     song: str
@@ -194,22 +265,49 @@ def _run_song(song: Song, workdir: str, stages: Sequence[str], options: dict, fo
     ctx = StageContext(song=song, wd=SongDir.of(workdir, song.id), options=options, log=log,
                        progress=progress)
     res = SongResult(song=song.id, ok=True)
-    for st in stages:
-        if queue is not None:
-            queue.put(("stage", song.id, st, None, 0))
-        try:
-            res.reports[st] = run_stage(st, ctx, force=force)
-        except PandoraError as e:
-            res.ok, res.error = False, f"{st}: {e}"
-            break
-        except Exception as e:  # noqa: BLE001 - one song's crash must not stop the others
-            res.ok = False
-            res.error = f"{st}: internal error {type(e).__name__}: {e}"
-            tb = traceback.format_exc()
-            ctx.wd.root.mkdir(parents=True, exist_ok=True)
-            (ctx.wd.root / f"{st}.traceback.txt").write_text(tb)
-            break
+    try:
+        lock = song_lock(ctx.wd.root, song.id, float(options.get("lock.wait_s", 0.0)), log)
+        lock.__enter__()
+    except SongBusy as e:
+        res.ok, res.error = False, str(e)
+        return res
+    st = stages[0] if stages else ""
+    try:
+        for st in stages:
+            if queue is not None:
+                queue.put(("stage", song.id, st, None, 0))
+            try:
+                res.reports[st] = run_stage(st, ctx, force=force)
+            except PandoraError as e:
+                res.ok, res.error = False, f"{st}: {e}"
+                break
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except Exception as e:  # noqa: BLE001 - one song's crash must not stop the others
+                res.ok = False
+                res.error = f"{st}: internal error {type(e).__name__}: {e}"
+                tb = traceback.format_exc()
+                ctx.wd.root.mkdir(parents=True, exist_ok=True)
+                (ctx.wd.root / f"{st}.traceback.txt").write_text(tb)
+                break
+    except KeyboardInterrupt:
+        raise Interrupted(f"song {song.id}, stage {st}") from None
+    finally:
+        lock.__exit__(None, None, None)
     return res
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Ends a pool's workers now (Ctrl-C): their outputs are atomic, so nothing half-written is
+    left that looks finished, and a re-run resumes."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            p.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(OSError, ValueError, AttributeError, AssertionError):
+            p.join(timeout=5.0)
 
 
 def run_songs(
@@ -253,7 +351,8 @@ def run_songs(
         queue = mgr.Queue()
         prog.queue = queue
         by_id: dict[str, SongResult] = {}
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+        try:
             futs = {pool.submit(_run_song, s, workdir, list(stages), options, force, queue): s
                     for s in songs}
             pending = set(futs)
@@ -265,5 +364,14 @@ def run_songs(
                     by_id[r.song] = r
                     prog.finish_song(r.song, r.ok)
             prog.drain()
-        mgr.shutdown()
+            pool.shutdown()
+        except KeyboardInterrupt:
+            _stop_workers(pool)
+            running = [f"song {s}, stage {st}" for s, st in prog.running().items()
+                       if s not in by_id]
+            raise Interrupted("; ".join(running)) from None
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+            with contextlib.suppress(Exception):
+                mgr.shutdown()
         return [by_id[s.id] for s in songs]

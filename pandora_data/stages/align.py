@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from pandora_data import checks
 from pandora_data.errors import PandoraError, StageError
 from pandora_data.music import fingering as fing
 from pandora_data.music import onsets
@@ -303,6 +304,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
         start = max(start, span[0] - offset)
         end = min(end, span[1] - offset)
     episode = song.cut(start, end)
+    if span is not None:  # a far longer MIDI (another piece) would align "ok", mostly unexplained
+        report["midi_in_video"] = checks.midi_in_video(
+            song_rec.id, song.n_notes, episode.n_notes, song.duration - song.first_onset,
+            span[1] - span[0])
     if episode.n_notes == 0:
         raise StageError(
             f"song {song_rec.id!r}: no MIDI note falls inside the video with offset {offset:.2f} s "

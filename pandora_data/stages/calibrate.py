@@ -51,7 +51,8 @@ def _samples(ctx: StageContext) -> int:
 
 
 def _inputs(ctx: StageContext) -> dict[str, Path | None]:
-    out: dict[str, Path | None] = {"video": ctx.wd.video(), "midi": ctx.wd.midi}
+    out: dict[str, Path | None] = {"video": ctx.wd.video(),
+                                   "midi": ctx.wd.midi if ctx.song.has_midi else None}
     if ctx.wd.hands.exists():
         out["hands"] = ctx.wd.hands
     return out
@@ -210,7 +211,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         raise StageError(f"song {ctx.song.id!r}: no fetched video in {ctx.wd.source_dir}; run "
                          "`pandora-data fetch` first")
     params = _params(ctx)
-    pitches = _midi_pitches(ctx.wd.midi) if ctx.wd.midi.exists() else None
+    pitches = (_midi_pitches(ctx.wd.midi) if ctx.song.has_midi and ctx.wd.midi.exists()
+               else None)
     hands = ctx.wd.hands if ctx.wd.hands.exists() else None
     try:
         cal, frame_index, overlay, extra = calibrate_video(

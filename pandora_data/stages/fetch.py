@@ -74,8 +74,8 @@ def robopianist_midi(name: str) -> Path:
     return p
 
 
-def _midi_input(song_midi: str) -> Path | None:
-    if is_url(song_midi):
+def _midi_input(song_midi: str | None) -> Path | None:
+    if song_midi is None or is_url(song_midi):
         return None
     if song_midi.startswith(ROBOPIANIST_SCHEME):
         return robopianist_midi(song_midi)
@@ -336,7 +336,9 @@ def _inputs(ctx: StageContext) -> dict[str, Path | None]:
 
 def _params(ctx: StageContext) -> dict[str, Any]:
     s = ctx.song
-    p: dict[str, Any] = {"midi_url": s.midi if is_url(s.midi) else None}
+    p: dict[str, Any] = {"midi_url": s.midi if s.midi and is_url(s.midi) else None}
+    if s.midi is None:
+        p["midi"] = None  # video-only: a song that gains a MIDI later fetches again
     if s.video is not None:
         p["video_url"] = s.video if is_url(s.video) else None
         p["max_height"] = _opts(ctx)[0] if is_url(s.video) else None  # a copy has no format choice
@@ -353,7 +355,7 @@ def _has_audio(wd: SongDir) -> bool:
 
 def _outputs(ctx: StageContext) -> list[Path]:
     wd = ctx.wd
-    out = [wd.midi]
+    out = [wd.midi] if ctx.song.midi is not None else []
     if ctx.song.video is None:
         return out
     out += [wd.video() or wd.video_path("mp4"), wd.video_info]
@@ -386,6 +388,11 @@ def fetch_video(source: str, wd: SongDir, max_height: int, timeout_s: float, ret
         scratch.rmdir()
         scratch.parent.rmdir()
     _remove_other_videos(wd, dest)
+    whole = vframes.completeness(dest)
+    if whole.truncated:
+        dest.unlink()  # a cut file must not pass for the video at the next run
+        raise StageError(f"{source}: the video is truncated: it {whole.describe()}; download it "
+                         "again (or re-encode it whole) and re-run with --force")
     audio: dict[str, Any] | None = None
     if vinfo.has_audio:
         audio = extract_audio(dest, wd.audio)
@@ -396,6 +403,7 @@ def fetch_video(source: str, wd: SongDir, max_height: int, timeout_s: float, ret
         "width": vinfo.width, "height": vinfo.height, "ext": _ext_of(dest), "fps": vinfo.fps,
         "duration_s": vinfo.duration, "vcodec": vinfo.codec, "has_audio": audio is not None,
         "max_height": max_height if kind == "url" else None,
+        "completeness": whole.as_dict(),
     }
     info["pandora"] = chosen
     write_json(wd.video_info, info)
@@ -409,7 +417,14 @@ def run(ctx: StageContext) -> dict[str, Any]:
     song, wd = ctx.song, ctx.wd
     report: dict[str, Any] = {}
     # MIDI first: it is small, and a bad MIDI should fail before a long download.
-    report["midi"] = fetch_midi(song.midi, wd.midi, timeout_s, retries)
+    if song.midi is not None:
+        report["midi"] = fetch_midi(song.midi, wd.midi, timeout_s, retries)
+    else:
+        report["midi"] = None
+        if wd.midi.exists():
+            wd.midi.unlink()  # a stale MIDI of an earlier manifest must not pass for this song's
+        ctx.log("fetch: video-only song (no midi): track, calibrate, depth and view work; align "
+                "and later stages need a MIDI")
     if song.video is None:
         report.update(video=None, has_audio=False, duration_s=None, audio=None)
         ctx.log("fetch: MIDI-only song, no video")

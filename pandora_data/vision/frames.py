@@ -23,6 +23,11 @@ from pandora_data.errors import StageError
 _FALLBACK_FPS = 30.0  # only when a stream declares no rate at all and no timestamps are usable
 DEFAULT_PREFETCH_FRAMES = 8  # decoded frames buffered ahead of the consumer (bounded memory)
 _PUT_POLL_S = 0.1
+# A video counts as truncated when its packets stop this far short of the declared length: more
+# than _TRUNCATED_MIN_S and more than _TRUNCATED_SHARE of it (container/stream durations of whole
+# files differ by a frame or a pre-roll, well under both).
+_TRUNCATED_MIN_S = 1.0
+_TRUNCATED_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,78 @@ def probe(path: Path | str) -> VideoInfo:
         return VideoInfo(width=int(s.codec_context.width), height=int(s.codec_context.height),
                          fps=_rate(s), duration=duration, codec=s.codec_context.name or "",
                          has_audio=bool(c.streams.audio))
+    finally:
+        c.close()
+
+
+@dataclass(frozen=True)
+class Completeness:
+    """How much of its declared length a video file holds (from its packets, no decoding).
+
+    Attributes:
+        declared_s: the video stream's declared duration (else the container's), s; 0 unknown.
+        declared_frames: the stream's declared frame count, 0 when unknown.
+        packets: video packets with data in the file.
+        covered_s: end of the last packet (pts + one frame period) from the stream start, s.
+        truncated: whether the packets stop clearly short of the declared length.
+    """
+
+    declared_s: float
+    declared_frames: int
+    packets: int
+    covered_s: float
+    truncated: bool
+
+    def as_dict(self) -> dict[str, object]:
+        return {"declared_s": round(self.declared_s, 4), "declared_frames": self.declared_frames,
+                "packets": self.packets, "covered_s": round(self.covered_s, 4),
+                "truncated": self.truncated}
+
+    def describe(self) -> str:
+        frames = (f", {self.packets} of {self.declared_frames} frames"
+                  if self.declared_frames else "")
+        return f"holds {self.covered_s:.1f} s of its declared {self.declared_s:.1f} s{frames}"
+
+
+def completeness(path: Path | str) -> Completeness:
+    """Compares a video's packets with its declared duration and frame count (demux only, fast):
+    a half-downloaded or cut file decodes fewer frames than it claims, silently.
+
+    Raises:
+        StageError: unreadable file or no video stream.
+    """
+    c = _open(path)
+    try:
+        s = c.streams.video[0]
+        rate = _rate(s)
+        declared = 0.0
+        if s.duration and s.time_base:
+            declared = float(s.duration * s.time_base)
+        elif c.duration:
+            declared = float(c.duration / av.time_base)
+        start = float(s.start_time * s.time_base) if s.start_time is not None and s.time_base \
+            else 0.0
+        n, end = 0, 0.0
+        try:
+            for pk in c.demux(s):
+                if pk.size == 0:
+                    continue
+                n += 1
+                if pk.pts is not None and pk.time_base is not None:
+                    end = max(end, float(pk.pts * pk.time_base) - start + 1.0 / rate)
+        except av.error.FFmpegError:
+            pass  # a damaged tail: what was read so far is what the file holds
+        if end == 0.0:
+            end = n / rate
+        frames = int(s.frames or 0)
+        short_s = declared - end
+        short_frames = frames - n if frames else 0
+        truncated = (
+            (declared > 0 and short_s > max(_TRUNCATED_MIN_S, _TRUNCATED_SHARE * declared))
+            or (frames > 0 and short_frames > max(_TRUNCATED_MIN_S * rate, _TRUNCATED_SHARE
+                                                   * frames))
+        )
+        return Completeness(declared, frames, n, end, bool(truncated))
     finally:
         c.close()
 
