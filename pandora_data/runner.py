@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pandora_data.errors import Interrupted, PandoraError, SongBusy
 from pandora_data.manifest import Song
@@ -34,6 +34,7 @@ _VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopia
                      "librosa", "pyarrow", "av", "yt-dlp", "torch")
 REPORT_VERSION = 1
 MIDI_STAGES: tuple[str, ...] = ("align", "retarget")  # stages that need the song's MIDI
+_C = TypeVar("_C")
 _POLL_S = 0.2  # how often the parent refreshes progress from worker messages
 LOCK_NAME = ".lock"  # per song work dir; flock'ed while a process runs stages for the song
 _LOCK_POLL_S = 0.5  # how often a run waiting for a song's lock (option lock.wait_s) retries
@@ -62,6 +63,15 @@ class StageContext:
 
     def opt(self, key: str, default: Any = None) -> Any:
         return self.options.get(key, default)
+
+    def config(self, cls: type[_C]) -> _C:
+        """The stage config ``cls`` (:mod:`pandora_data.config`): its defaults, overridden by the
+        song's ``[songs.options]`` in the manifest, overridden by this run's options."""
+        from pandora_data.config import build_config
+
+        return build_config(cls, self.song.options, self.options,
+                            where=[f"manifest {self.song.manifest}, song {self.song.id!r}",
+                                   "command line"])
 
     def flag(self, key: str, default: bool) -> bool:
         """Option ``key`` as a bool: options may arrive as strings ("false", "0", "no", "off")."""
