@@ -93,13 +93,15 @@ def os_error_message(e: OSError) -> str:
 
 @contextlib.contextmanager
 def fail_on_user_error(exit_code: int = EXIT_USER_ERROR,
-                       also: tuple[type[Exception], ...] = ()) -> Iterator[None]:
+                       also: tuple[type[Exception], ...] = (),
+                       on_interrupt: str = "finished work is kept: re-run the same command to "
+                                           "resume") -> Iterator[None]:
     """Turns failures into one line and an exit code, never a traceback.
 
     :class:`PandoraError` (and ``also``) and environment OSErrors (full disk, no permission) exit
     ``exit_code`` (default 2, user error); any other exception is an internal error (exit 1, the
     line says to set ``PANDORA_DEBUG=1`` for the traceback); Ctrl-C exits 130 with a line saying
-    what was interrupted.
+    what was interrupted and ``on_interrupt`` (what is kept, how to resume).
     """
     from pandora_data.errors import Interrupted, PandoraError
 
@@ -112,8 +114,7 @@ def fail_on_user_error(exit_code: int = EXIT_USER_ERROR,
         raise typer.Exit(exit_code) from None
     except KeyboardInterrupt as e:
         where = f" ({e.where})" if isinstance(e, Interrupted) and e.where else ""
-        error_line(f"interrupted{where}; finished work is kept: re-run the same command to "
-                   "resume")
+        error_line(f"interrupted{where}; {on_interrupt}")
         raise typer.Exit(EXIT_INTERRUPTED) from None
     except OSError as e:
         if e.errno not in _ENV_ERRNOS or os.environ.get(DEBUG_ENV):

@@ -10,7 +10,15 @@ from typing import Annotated
 
 import typer
 
-from cli.common import console, fail_on_user_error
+from cli.common import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    check_output,
+    console,
+    error_line,
+    fail_on_user_error,
+    say,
+)
 
 app = typer.Typer(
     name="pandora-data",
@@ -37,6 +45,13 @@ StrideOpt = Annotated[int, typer.Option("--depth-stride", min=1, help="depth: ne
 TrackJobsOpt = Annotated[int, typer.Option("--track-jobs", min=1, help="track: processes per video.")]
 
 _DEFAULT_WORKDIR = Path("work")
+# Rough free space checked before work starts (MiB): a song's work dir holds its video, audio,
+# tables and reports; a shard dataset is a few MiB per minute of episodes.
+_WORKDIR_MIN_FREE_MIB = 64.0
+_SHARDS_MIN_FREE_MIB = 16.0
+_SAVE_MIN_FREE_MIB = 16.0
+_BYTES_PER_MIB = 1 << 20
+_WORK_PER_VIDEO_BYTE = 2.0  # a fetched video is copied, and its decoded audio is about as big
 
 
 def _options(max_height: int, model: Path | None, no_smooth: bool, depth_backend: str,
@@ -72,14 +87,40 @@ def _select(target: str, midi: str | None, songs: list[str] | None):
     return [s for s in all_songs if s.id in songs]
 
 
+def _workdir_need_mib(songs: list) -> float:
+    """Rough free space a run needs in the work dir (MiB): local videos twice over, plus a floor."""
+    total = 0
+    for s in songs:
+        if s.video and Path(s.video).is_file():
+            total += Path(s.video).stat().st_size
+    return _WORKDIR_MIN_FREE_MIB + _WORK_PER_VIDEO_BYTE * total / _BYTES_PER_MIB
+
+
 def _run(stages: list[str], target: str, workdir: Path, midi: str | None, song: list[str] | None,
-         force: bool, jobs: int, executor: str, options: dict) -> tuple[list, list]:
-    """Runs ``stages`` for the selected songs; returns (songs, results), exits 1 if any failed."""
+         force: bool, jobs: int, executor: str, options: dict,
+         outputs: tuple[tuple[Path, str, float], ...] = ()) -> tuple[list, list]:
+    """Runs ``stages`` for the selected songs; returns (songs, results), exits 1 if any failed.
+
+    Before any work: the songs are loaded and checked, the work dir and ``outputs`` (``(path,
+    option, MiB needed)``) are checked writable with room, and songs without the MIDI that a
+    stage needs are failed at once (all of them: a user error, exit 2).
+    """
     from pandora_data import runner
 
     selected = _select(target, midi, song)
-    results = runner.run_songs(selected, workdir, stages, options=options, force=force, jobs=jobs,
-                               executor=executor)
+    check_output(workdir, "-w", _workdir_need_mib(selected))
+    for path, option, need in outputs:
+        check_output(path, option, need)
+    wants_midi = [st for st in stages if st in runner.MIDI_STAGES]
+    no_midi = [s for s in selected if not s.has_midi] if wants_midi else []
+    if no_midi and len(no_midi) == len(selected):
+        raise runner.needs_midi_error(no_midi[0], wants_midi[0])
+    runnable = [s for s in selected if s.has_midi] if no_midi else selected
+    results = runner.run_songs(runnable, workdir, stages, options=options, force=force,
+                               jobs=jobs, executor=executor)
+    results += [runner.SongResult(song=s.id, ok=False,
+                                  error=str(runner.needs_midi_error(s, wants_midi[0])))
+                for s in no_midi]
     failed = [r for r in results if not r.ok]
     for r in results:
         if r.ok:
@@ -87,12 +128,13 @@ def _run(stages: list[str], target: str, workdir: Path, midi: str | None, song: 
             for st, rep in r.reports.items():
                 status = "skipped" if rep.get("skipped") else rep.get("status", "ok")
                 parts.append(f"{st}:{status}")
-            console.print(f"[green]ok[/green] {r.song}  " + " ".join(parts))
+            say(f"{r.song}  " + " ".join(parts), "ok", "green")
     for r in failed:
-        console.print(f"[red]FAILED[/red] {r.song}: {r.error}")
+        say(f"{r.song}: {r.error}", "FAILED", "red")
     if failed:
-        console.print(f"[red]{len(failed)} of {len(results)} songs failed[/red]")
-        raise typer.Exit(1)
+        say(f"{len(failed)} of {len(results)} songs failed; finished stages are kept, fix the "
+            "line(s) above and re-run", "", "")
+        raise typer.Exit(EXIT_FAILED)
     return selected, results
 
 
@@ -158,30 +200,52 @@ def build(
 
         opts = _options(max_height, model, no_smooth, depth_backend, depth_weights, depth_stride,
                         ray_address, track_jobs)
+        _check_shards_out(out)
         selected, results = _run(list(STAGE_ORDER), target, workdir, midi, song, force, jobs,
-                                 executor, opts)
+                                 executor, opts, outputs=((out, "--out", _SHARDS_MIN_FREE_MIB),))
         summary = shards.build_from_workdir(selected, workdir, out)
         for r in results:
             rep = r.reports.get("retarget", {})
             rp = rep.get("replay") or {}
             if rp:
-                console.print(f"  {r.song}: replay F1 {rp.get('f1', float('nan')):.3f}, "
-                              f"onset F1 {rp.get('onset_f1', float('nan')):.3f}")
-        console.print(f"wrote {out}: {json.dumps(summary, default=str)}")
+                say(f"  {r.song}: replay F1 {rp.get('f1', float('nan')):.3f}, "
+                    f"onset F1 {rp.get('onset_f1', float('nan')):.3f}")
+        say(f"wrote {out}: {json.dumps(summary, default=str)}")
 
 
 @app.command()
 def validate(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder.")]) -> None:
     """Check a shard dataset: schema, index continuity, NaN/inf, stats vs data."""
     with fail_on_user_error():
-        from pandora_data import shards
+        from pandora_data import checks, shards
 
-        problems = shards.validate(shards_dir)
+        _check_dataset_dir(shards_dir)
+        problems = checks.shard_files(shards_dir) or shards.validate(shards_dir)
         if problems:
             for p in problems:
-                console.print(f"[red]invalid[/red] {p}")
-            raise typer.Exit(1)
-        console.print(f"[green]valid[/green] {shards_dir}")
+                say(p, "invalid", "red")
+            raise typer.Exit(EXIT_FAILED)
+        say(str(shards_dir), "valid", "green")
+
+
+def _check_shards_out(out: Path) -> None:
+    """``build --out`` must be new, empty, or an earlier shard dataset (which is replaced)."""
+    from pandora_data.errors import PandoraError
+
+    if out.is_dir() and any(out.iterdir()) and not (out / "meta" / "info.json").is_file():
+        raise PandoraError(f"--out {out}: exists and is not a shard dataset; choose another "
+                           "--out or remove it")
+
+
+def _check_dataset_dir(path: Path) -> None:
+    from pandora_data.errors import PandoraError
+
+    if not path.exists():
+        raise PandoraError(f"{path}: no such folder; give a shard dataset folder written by "
+                           "`pandora-data build --out`")
+    if not path.is_dir():
+        raise PandoraError(f"{path}: is a file; give the shard dataset folder (the one holding "
+                           "meta/info.json)")
 
 
 @app.command()
@@ -189,23 +253,26 @@ def info(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder."
          as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
     """Songs, frames, duration and features of a shard dataset."""
     with fail_on_user_error():
-        from pandora_data import shards
+        from pandora_data import checks, shards
 
+        _check_dataset_dir(shards_dir)
+        checks.require_whole_shards(shards_dir)
         d = shards.info(shards_dir)
         if as_json:
             print(json.dumps(d, indent=2, default=str))
             return
+        from rich.markup import escape
         from rich.table import Table
 
-        t = Table(title=str(shards_dir))
+        t = Table(title=escape(str(shards_dir)))
         for c in ("song", "frames", "duration (s)"):
             t.add_column(c)
         for s in d["songs"]:
-            t.add_row(str(s["id"]), str(s["frames"]), f"{s['duration_s']:.1f}")
+            t.add_row(escape(str(s["id"])), str(s["frames"]), f"{s['duration_s']:.1f}")
         console.print(t)
-        console.print(f"{d['total_frames']} frames, {d['duration_s']:.1f} s")
+        say(f"{d['total_frames']} frames, {d['duration_s']:.1f} s")
         for f in d["features"]:
-            console.print(f"  {f['name']}: {f['dtype']} {f['shape']}")
+            say(f"  {f['name']}: {f['dtype']} {f['shape']}")
 
 
 @app.command()
@@ -217,8 +284,8 @@ def models(
     with fail_on_user_error():
         from pandora_data.vision import models as vmodels
 
-        m = vmodels.provision(task=task, cache_dir=cache_dir, log=console.print)
-        console.print(f"hand model: {m.path} ({m.how})")
+        m = vmodels.provision(task=task, cache_dir=cache_dir, log=say)
+        say(f"hand model: {m.path} ({m.how})")
 
 
 @app.command()
@@ -241,15 +308,16 @@ def view(
         if not (save or spawn or serve):
             raise PandoraError("view: say where to show it: --save out.rrd, --spawn or --serve")
         (s,) = _select(target, midi, [song])
+        if save is not None:
+            check_output(save, "--save", _SAVE_MIN_FREE_MIB, folder=False)
         counts = viz.log_song(s, SongDir.of(workdir, s.id), save=save, spawn=spawn, serve=serve,
                               max_frames=max_frames)
         keep = counts.pop("recording", None)  # the gRPC server lives as long as this object
-        console.print(f"logged {s.id}: {json.dumps(counts, default=str)}"
-                      + (f" -> {save}" if save else ""))
+        say(f"logged {s.id}: {json.dumps(counts, default=str)}" + (f" -> {save}" if save else ""))
         if serve:
             import time
 
-            console.print(f"serving at {counts.get('uri', '?')}; Ctrl-C to stop")
+            say(f"serving at {counts.get('uri', '?')}; Ctrl-C to stop")
             try:
                 while True:
                     time.sleep(1)
@@ -261,9 +329,11 @@ def main() -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
         app()
-    except KeyboardInterrupt:
-        console.print("[red]interrupted[/red]: finished stages are kept; rerun to resume")
-        sys.exit(130)
+    except KeyboardInterrupt:  # outside a command (e.g. while importing): nothing was written
+        error_line("interrupted; finished work is kept: re-run the same command to resume")
+        sys.exit(EXIT_INTERRUPTED)
+    except BrokenPipeError:  # e.g. `pandora-data info x --json | head`
+        sys.exit(EXIT_FAILED)
 
 
 if __name__ == "__main__":

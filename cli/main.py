@@ -1,7 +1,9 @@
 """`pandora`: train, evaluate and fine-tune residual DDIM diffusion policies (thin Typer app).
 
 Each command parses its options, calls into :mod:`pandora_policy`, and prints the result.
-User errors (:class:`pandora_data.errors.PandoraError`) print one line and exit 1.
+User errors (:class:`pandora_data.errors.PandoraError`, bad values) print one line and exit 2,
+internal errors exit 1, Ctrl-C exits 130 (the exit codes of :mod:`cli.common`, shared with
+`pandora-data`). Inputs (the dataset, a run dir) and outputs are checked before any work.
 """
 
 from __future__ import annotations
@@ -15,8 +17,8 @@ from typing import Any
 import typer
 from rich.console import Console
 
+from cli.common import EXIT_FAILED, EXIT_INTERRUPTED, check_output, error_line, fail_on_user_error
 from cli.common import console as _err  # also silences third-party import noise
-from cli.common import fail_on_user_error
 from pandora_data.errors import PandoraError
 
 app = typer.Typer(
@@ -27,19 +29,32 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 _console = Console()
+_RUN_MIN_FREE_MIB = 64.0  # rough room a run dir needs (checkpoints of a small U-Net, logs)
+_EVAL_MIN_FREE_MIB = 16.0
+
+
+_ON_INTERRUPT = {
+    "train": "the last checkpoint in --out is kept: re-run with --resume to continue from it",
+    "eval": "nothing final was written: re-run the same command",
+    "finetune": "re-run the same command to start the fine-tuning again",
+}
 
 
 def _user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Runs a command; a PandoraError or bad value becomes one line on stderr and exit 1."""
+    """Runs a command; a PandoraError or bad value becomes one line on stderr and exit 2, Ctrl-C
+    exits 130 with a line saying what a re-run does."""
+    verb = fn.__name__.rstrip("_")
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            with fail_on_user_error(exit_code=1, also=(ValueError,)):
+        with fail_on_user_error(also=(ValueError,), on_interrupt=_ON_INTERRUPT.get(
+                verb, "re-run the same command")):
+            try:
                 return fn(*args, **kwargs)
-        except KeyboardInterrupt:
-            _err.print("interrupted (progress so far is checkpointed; use --resume)")
-            raise typer.Exit(130) from None
+            except KeyboardInterrupt:
+                from pandora_data.errors import Interrupted
+
+                raise Interrupted(f"pandora {verb}") from None
 
     return wrapper
 
@@ -55,10 +70,82 @@ def _parse_dims(text: str) -> tuple[int, ...]:
     return dims
 
 
-def _check_dataset(path: Path) -> None:
+def _check_dataset(path: Path, full: bool = False) -> None:
+    """The dataset is a whole shard store (``full``: also everything `pandora-data validate`
+    checks, so that training never runs on data that validate rejects)."""
+    from pandora_data import checks
+
     if not (path / "meta" / "info.json").is_file():
         raise PandoraError(f"--dataset {path}: not a shard store (no meta/info.json); build one "
                            "with `pandora-data build`")
+    checks.require_whole_shards(path, "--dataset")
+    if full:
+        from pandora_data import shards
+
+        problems = shards.validate(path)
+        if problems:
+            more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+            raise PandoraError(f"--dataset {path}: fails validation: {problems[0]}{more}; see "
+                               f"`pandora-data validate {path}` and rebuild it")
+
+
+def _check_run_dir(run_dir: Path, option: str, state: bool = False) -> None:
+    """A run dir's checkpoint files load (whole weights, complete JSON); one line naming the
+    damaged file otherwise. ``state``: also ``train_state.pt`` (for --resume)."""
+    import json
+
+    if not run_dir.is_dir():
+        raise PandoraError(f"{option} {run_dir}: no such run dir; give a folder written by "
+                           "`pandora train --out`")
+    broken = "the run dir is damaged: copy it again or retrain"
+    for name in ("config.json", "normalizer.json"):
+        p = run_dir / name
+        if not p.is_file():
+            raise PandoraError(f"{option} {run_dir}: missing {name}; is this a `pandora train` "
+                               "run dir?")
+        try:
+            doc = json.loads(p.read_text())
+        except (UnicodeDecodeError, ValueError) as e:
+            raise PandoraError(f"{p}: not valid JSON ({str(e).splitlines()[0]}); {broken}"
+                               ) from None
+        try:
+            if name == "config.json":
+                from pandora_policy.policy import PolicyConfig
+
+                PolicyConfig.from_json(doc["policy"])
+            else:
+                from pandora_policy.data import Normalizer
+
+                Normalizer.from_json(doc)
+        except KeyError as e:
+            raise PandoraError(f"{p}: lacks key {e}; {broken}") from None
+        except (TypeError, ValueError, AttributeError) as e:
+            raise PandoraError(f"{p}: malformed ({type(e).__name__}: {e}); {broken}") from None
+    weights = run_dir / "model.safetensors"
+    if not weights.is_file():
+        raise PandoraError(f"{option} {run_dir}: missing model.safetensors; is this a `pandora "
+                           "train` run dir?")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(weights), "pt") as f:
+            for k in f.keys():  # noqa: SIM118 - safe_open has keys(), not __iter__
+                f.get_slice(k)
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
+        raise PandoraError(f"{weights}: unreadable weights ({str(e).splitlines()[0]}); "
+                           f"{broken}") from None
+    if state:
+        st = run_dir / "train_state.pt"
+        if not st.is_file():
+            raise PandoraError(f"--resume: {st} does not exist; start without --resume")
+        import torch
+
+        try:
+            torch.load(st, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - torch raises RuntimeError/EOFError/pickle errors
+            raise PandoraError(f"{st}: unreadable training state ({str(e).splitlines()[0]}); "
+                               "the last checkpoint is damaged: start a new --out without "
+                               "--resume") from None
 
 
 @app.command()
@@ -85,21 +172,32 @@ def train(
     progress: bool = typer.Option(True, help="Show the progress bar."),
 ) -> None:
     """Train a residual DDIM diffusion policy (runs data-parallel under torchrun)."""
-    from pandora_policy.policy import PolicyConfig
+    if epochs < 1 or batch_size < 1:
+        raise PandoraError("--epochs and --batch-size must be >= 1")
+    if max_steps is not None and max_steps < 1:
+        raise PandoraError(f"--max-steps {max_steps}: give >= 1 (or leave it out to train for "
+                           "--epochs)")
+    if not 0.0 <= val_fraction < 1.0:
+        raise PandoraError(f"--val-fraction {val_fraction}: give a share in [0, 1)")
+    if not lr > 0:  # also NaN
+        raise PandoraError(f"--lr {lr}: give a positive learning rate")
+    if prediction not in ("epsilon", "sample"):
+        raise PandoraError(f"--prediction {prediction}: use epsilon or sample")
+    check_output(out, "--out", _RUN_MIN_FREE_MIB)
+    if out.exists() and (out / "train_state.pt").exists() and not resume:
+        raise PandoraError(f"--out {out} already holds a run; pass --resume or pick a new --out")
+    if resume:
+        _check_run_dir(out, "--out", state=True)
+    _check_dataset(dataset, full=True)
+    dims = _parse_dims(down_dims)
+    from pandora_policy.policy import PolicyConfig  # torch: after the quick checks
     from pandora_policy.train import TrainConfig
     from pandora_policy.train import train as run_train
 
-    _check_dataset(dataset)
-    if epochs < 1 or batch_size < 1:
-        raise PandoraError("--epochs and --batch-size must be >= 1")
-    if prediction not in ("epsilon", "sample"):
-        raise PandoraError(f"--prediction {prediction}: use epsilon or sample")
-    if out.exists() and (out / "train_state.pt").exists() and not resume:
-        raise PandoraError(f"--out {out} already holds a run; pass --resume or pick a new --out")
     cfg = TrainConfig(dataset=str(dataset), out=str(out), epochs=epochs, batch_size=batch_size,
                       device=device, seed=seed, max_steps=max_steps, lr=lr,
                       val_fraction=val_fraction, threads=threads)
-    pcfg = PolicyConfig(down_dims=_parse_dims(down_dims), residual=not no_residual,
+    pcfg = PolicyConfig(down_dims=dims, residual=not no_residual,
                         use_fingertips=fingertips, ddim_steps=ddim_steps, prediction=prediction)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)
     if summary["world_size"] > 1 and not _is_rank0():
@@ -138,11 +236,13 @@ def eval_(
     threads: int | None = typer.Option(1, help="torch CPU threads (1 is fastest for batch 1)."),
 ) -> None:
     """Closed-loop RoboPianist rollouts: policy vs IK nominal; writes eval.json and eval.md."""
+    _check_run_dir(checkpoint, "--checkpoint")
+    check_output(checkpoint / "eval", "--checkpoint", _EVAL_MIN_FREE_MIB)
+    _check_dataset(dataset)
     import torch
 
     from pandora_policy.evaluate import evaluate, markdown_table
 
-    _check_dataset(dataset)
     if threads:
         torch.set_num_threads(threads)
     song_list = [s.strip() for s in songs.split(",") if s.strip()] if songs else None
@@ -176,12 +276,15 @@ def finetune(
     device: str = typer.Option("auto", help="auto, cpu, cuda."),
 ) -> None:
     """Reward-weighted fine-tuning with the composite reward (see pandora_policy.finetune)."""
+    _check_run_dir(checkpoint, "--checkpoint")
+    if out is not None:
+        check_output(out, "--out", _RUN_MIN_FREE_MIB)
+    _check_dataset(dataset)
     try:
         from pandora_policy import finetune as ft
     except ImportError:
         raise PandoraError("fine-tuning is not available in this install "
                            "(pandora_policy.finetune is missing)") from None
-    _check_dataset(dataset)
     kwargs: dict[str, Any] = {"checkpoint": checkpoint, "dataset": dataset, "out": out,
                               "oracle": oracle, "seed": seed, "device": device}
     if songs:
@@ -204,5 +307,8 @@ def main() -> None:
     """Console-script entry point."""
     try:
         app()
+    except KeyboardInterrupt:  # outside a command (e.g. while importing): nothing was written
+        error_line("interrupted; nothing was written: re-run the same command")
+        sys.exit(EXIT_INTERRUPTED)
     except BrokenPipeError:  # e.g. `pandora eval ... | head`
-        sys.exit(1)
+        sys.exit(EXIT_FAILED)

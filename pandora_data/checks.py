@@ -112,10 +112,11 @@ def shard_files(root: Path | str) -> list[str]:
     return problems
 
 
-def require_whole_shards(root: Path | str, option: str = "--dataset") -> None:
-    """Raises a one-line :class:`PandoraError` naming the first problem of :func:`shard_files`."""
+def require_whole_shards(root: Path | str, option: str = "") -> None:
+    """Raises a one-line :class:`PandoraError` naming the first problem of :func:`shard_files`
+    (prefixed with ``option``, e.g. ``"--dataset"``)."""
     problems = shard_files(root)
     if problems:
         more = f" (and {len(problems) - 1} more; see `pandora-data validate`)" \
             if len(problems) > 1 else ""
-        raise PandoraError(f"{option} {root}: {problems[0]}{more}")
+        raise PandoraError(f"{option + ' ' if option else ''}{problems[0]}{more}")

@@ -195,8 +195,8 @@ def load_midi(path: Path | str, transpose: int = 0, fix_octaves: bool = False) -
             raise PandoraError(
                 f"{path}: {int(out.sum())} note(s) outside the piano's A0..C8 "
                 f"(MIDI {LOWEST_PITCH}..{HIGHEST_PITCH}; this file spans {lo}..{hi} after a "
-                f"transpose of {transpose} octave(s)); set the song's `transpose` (octaves) or "
-                "the option align.fix_octaves=true"
+                f"transpose of {transpose} octave(s)); set `transpose = N` (octaves, -3..3) in "
+                "the song's [[songs]] entry of the manifest"
             )
         p = notes["pitch"][out]
         up = np.ceil((LOWEST_PITCH - p) / _OCTAVE).clip(min=0)

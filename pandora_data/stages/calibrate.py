@@ -38,9 +38,24 @@ from pandora_data.workdir import atomic_path, write_json
 DEFAULT_SAMPLES = 24  # frames sampled across the video for the median
 _HAND_MARGIN = 0.35  # hand mask grows by this fraction of the landmarks' bounding-box diagonal
 _DETECTOR_VERSION = 1  # bump when detection changes its output for the same inputs
-_OVERRIDE_HINT = ("add a [songs.keyboard] table to the manifest: corners = four [u, v] px "
-                  "(front-left, front-right, back-right, back-left, from the player's view) and "
-                  "lowest_pitch = MIDI pitch of the leftmost visible white key")
+_OVERRIDE_TEMPLATE = ("keyboard = { corners = [[u, v], [u, v], [u, v], [u, v]], "
+                      "lowest_pitch = N }")
+FAILED_FRAME = "calibrate_failed.png"  # the median frame, to read override corners off
+
+
+def override_hint(song_id: str, manifest: str, suggestion: str, frame: Path | None) -> str:
+    """The exact manifest override to write when automatic calibration fails (one line)."""
+    where = f"the [[songs]] entry of {song_id!r} in {manifest}" if manifest.endswith(".toml") \
+        else f"a manifest [[songs]] entry for {song_id!r} (a single video cannot take one)"
+    look = f" (read the pixels off {frame})" if frame is not None else ""
+    if suggestion:
+        return (f"check the best guess and add it to {where}: {suggestion}{look}; corners = the "
+                "visible white keys' front-left, front-right, back-right, back-left px from the "
+                "player's view, lowest_pitch = MIDI pitch of the leftmost visible white key")
+    return (f"add to {where}: {_OVERRIDE_TEMPLATE}{look}, with corners = the visible white keys' "
+            "front-left, front-right, back-right, back-left px from the player's view and "
+            "lowest_pitch = MIDI pitch of the leftmost visible white key (the same table can be "
+            "written as [songs.keyboard])")
 
 
 def _samples(ctx: StageContext) -> int:
@@ -197,7 +212,11 @@ def calibrate_video(video: Path, midi_pitches: list[int] | None, hands: Path | N
     if override is not None:
         cal = kb.from_corners(bg, override.corners, override.lowest_pitch)
     else:
-        cal = kb.detect(bg, midi_pitches, min_confidence=min_confidence)
+        try:
+            cal = kb.detect(bg, midi_pitches, min_confidence=min_confidence)
+        except kb.KeyboardNotFound as e:
+            e.background = bg  # for the user to read override corners off
+            raise
     pos = _choose_frame(grays, bg, _keyboard_mask(cal, (h, w)), masks)
     frame_bgr = cv2.cvtColor(frames[pos][1], cv2.COLOR_RGB2BGR)
     extra = {"frames_used": len(frames), "hands_masked": masks is not None
@@ -219,10 +238,19 @@ def run(ctx: StageContext) -> dict[str, Any]:
             video, pitches, hands, params["samples"], ctx.song.keyboard,
             params["min_confidence"], ctx.progress)
     except kb.KeyboardNotFound as e:
+        frame = None
+        bg = getattr(e, "background", None)
+        if bg is not None:
+            frame = ctx.wd.root / FAILED_FRAME
+            with atomic_path(frame) as tmp:
+                if not cv2.imwrite(str(tmp), np.clip(bg, 0, 255).astype(np.uint8)):
+                    frame = None
+        hint = override_hint(ctx.song.id, ctx.song.manifest, e.suggestion, frame)
         raise StageError(f"song {ctx.song.id!r}: no keyboard found automatically in "
-                         f"{video.name} ({e}); {_OVERRIDE_HINT}") from None
+                         f"{video.name} ({e}); {hint}") from None
     except StageError as e:
         raise StageError(f"song {ctx.song.id!r}: {e}") from None
+    (ctx.wd.root / FAILED_FRAME).unlink(missing_ok=True)
     with atomic_path(ctx.wd.keyboard_overlay) as tmp:
         if not cv2.imwrite(str(tmp), overlay):
             raise StageError(f"{ctx.wd.keyboard_overlay}: could not write the overlay PNG")

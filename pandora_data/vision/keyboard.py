@@ -81,6 +81,10 @@ _FRONT_STRIP_FRACS = (0.17, 0.5, 0.83)  # gap search levels between black-key fr
 _BACK_LEVEL_FRACS = (0.15, 0.45, 0.75)  # E|F and B|C gap levels from the back edge to black front
 _WALK_MAX_GAP = 2  # consecutive failing keys allowed inside the visible range (hand residue)
 _WALK_LOOKAHEAD = 3  # ... if this many keys after them pass
+# A longer stretch of failing keys (something in front of the keys: a music stand, a hand that
+# stays) is bridged when a whole octave (12 keys) after it passes.
+_WALK_MAX_HIDDEN = 24
+_WALK_HIDDEN_LOOKAHEAD = 12
 _WHITE_LEVEL_FRAC = 0.6  # a key is white if brighter than black + this * (white - black)
 _BLACK_LEVEL_FRAC = 0.5
 _MIN_VISIBLE_WHITE = 7
@@ -98,8 +102,18 @@ _MIN_OVERRIDE_FEATURES = 5
 _NORM_PIANO_M = 0.5  # coordinate normalisation of the homography fit (m)
 
 
+_MAX_TRIMMED_KEYS = 3  # a walk past a keyboard's end by this many keys is trimmed to A0..C8
+
+
 class KeyboardNotFound(StageError):
-    """No plausible keyboard in the image; the message says why."""
+    """No plausible keyboard in the image; the message says why.
+
+    Attributes:
+        suggestion: the best (rejected) detection as a manifest override line (see
+            :meth:`KeyboardCalibration.override_toml`), or "" when detection got no map at all.
+    """
+
+    suggestion: str = ""
 
 
 @dataclass(frozen=True)
@@ -160,6 +174,18 @@ class KeyboardCalibration:
     def to_piano(self, uv: np.ndarray) -> np.ndarray:
         """Image (..., 2) px -> piano-frame (..., 2) points (m) on the white-key-top plane."""
         return _apply(self.homography, uv)
+
+    def override_toml(self) -> str:
+        """This calibration as the manifest's keyboard override, one TOML line for a song's
+        ``[[songs]]`` entry: ``keyboard = { corners = [[u, v] x4], lowest_pitch = N }`` (the
+        visible white keys' outer corners: front-left, front-right, back-right, back-left)."""
+        whites = [k for k in self.keys if not k.black]
+        if not whites:
+            return ""
+        first, last = whites[0].polygon_px, whites[-1].polygon_px
+        corners = [first[0], last[1], last[2], first[3]]
+        text = ", ".join(f"[{u:.0f}, {v:.0f}]" for u, v in corners)
+        return f"keyboard = {{ corners = [{text}], lowest_pitch = {whites[0].pitch} }}"
 
     def to_json(self, frame_index: int) -> dict[str, Any]:
         """The keyboard.json document (columns documented in :mod:`pandora_data.tables`)."""
@@ -829,15 +855,20 @@ def _walk(gray: np.ndarray, g: np.ndarray, core: int, white: float, black: float
             while fails <= _WALK_MAX_GAP and not _key_passes(gray, g, p + fails * step, white,
                                                              black):
                 fails += 1
-            if fails > _WALK_MAX_GAP:
+            if fails <= _WALK_MAX_GAP:
+                nxt = p + fails * step
+                ahead = [nxt + j * step for j in range(_WALK_LOOKAHEAD)]
+                if all(_key_passes(gray, g, q, white, black) for q in ahead):
+                    last = ahead[-1]
+                    p = ahead[-1] + step
+                    continue
+            # or a longer stretch (an occluder: a music stand, a hand that stays) if a whole
+            # octave after it passes
+            resume = _after_occluder(gray, g, p, step, limit, white, black)
+            if resume is None:
                 break
-            nxt = p + fails * step
-            ahead = [nxt + j * step for j in range(_WALK_LOOKAHEAD)]
-            if all(_key_passes(gray, g, q, white, black) for q in ahead):
-                last = ahead[-1]
-                p = ahead[-1] + step
-            else:
-                break
+            last = resume
+            p = resume + step
         return last
 
     start = core
@@ -854,6 +885,35 @@ def _walk(gray: np.ndarray, g: np.ndarray, core: int, white: float, black: float
     while piano.is_black(new_hi) and new_hi > new_lo and _key_in_image(g, new_hi + 1, size):
         new_hi -= 1
     return new_lo, new_hi
+
+
+def _trim_to_piano(lo: int, hi: int) -> tuple[int, int] | None:
+    """The part of virtual range [lo, hi] (too long for a piano) that an octave placement puts
+    inside A0..C8, the placement covering the most keys; None when more than
+    :data:`_MAX_TRIMMED_KEYS` keys would go."""
+    best: tuple[int, int, int] | None = None
+    for shift in range(-12 * 20, 12 * 21, 12):
+        a = max(lo + shift, piano.LOWEST_PITCH) - shift
+        z = min(hi + shift, piano.HIGHEST_PITCH) - shift
+        if z - a > (best[1] - best[0] if best else -1):
+            best = (a, z, shift)
+    if best is None or (hi - lo) - (best[1] - best[0]) > _MAX_TRIMMED_KEYS:
+        return None
+    return best[0], best[1]
+
+
+def _after_occluder(gray: np.ndarray, g: np.ndarray, p: int, step: int, limit: int, white: float,
+                    black: float) -> int | None:
+    """Where the keys reappear after a stretch from ``p`` that fails: the last key of the first
+    run of :data:`_WALK_HIDDEN_LOOKAHEAD` passing keys starting within :data:`_WALK_MAX_HIDDEN`
+    keys, or None."""
+    for j in range(1, _WALK_MAX_HIDDEN + 1):
+        run = [p + (j + k) * step for k in range(_WALK_HIDDEN_LOOKAHEAD)]
+        if (run[-1] - limit) * step > 0:
+            return None
+        if all(_key_passes(gray, g, q, white, black) for q in run):
+            return run[-1]
+    return None
 
 
 def _key_in_image(g: np.ndarray, pitch: int, size: tuple[int, int]) -> bool:
@@ -954,9 +1014,11 @@ def detect(image: np.ndarray, midi_pitches: Sequence[int] | None = None,
         best = max(results, key=lambda r: r.confidence)
         if best.confidence >= min_confidence:
             return best
-        raise KeyboardNotFound(
+        err = KeyboardNotFound(
             f"keyboard found but implausible (confidence {best.confidence:.2f} < "
             f"{min_confidence:.2f}, residual {best.residual_px:.2f} px)")
+        err.suggestion = best.override_toml()
+        raise err
     reasons.sort(key=lambda r: -r[0])
     raise KeyboardNotFound(reasons[0][1] if reasons else "no keyboard found")
 
@@ -1007,8 +1069,16 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
     if len(_white_pitches(vlo, vhi)) < _MIN_VISIBLE_WHITE:
         raise _fail("white keys are not where the fitted homography puts them", 36)
     cands = _octave_candidates(vlo, vhi, midi_pitches)
+    trimmed = 0
     if not cands:
-        raise _fail(f"{vhi - vlo + 1} keys seen: more than a piano has", 40)
+        # A walk can run a key or two past a keyboard's end onto a bright case or a key cut by
+        # the frame edge: keep the placement inside A0..C8 that covers the most of the run.
+        inside = _trim_to_piano(vlo, vhi)
+        if inside is None:
+            raise _fail(f"{vhi - vlo + 1} keys seen: more than a piano has", 40)
+        trimmed = (vhi - vlo) - (inside[1] - inside[0])
+        vlo, vhi = inside
+        cands = _octave_candidates(vlo, vhi, midi_pitches)
     shift = cands[0]["shift"]
     g = _shift_g(ref.g, _key_y(vlo + shift) - _key_y(vlo))
     plo, phi = vlo + shift, vhi + shift
@@ -1053,6 +1123,7 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
         **_octave_verdict(cands, midi_pitches),
         "white_level": round(white, 1),
         "black_level": round(black, 1),
+        "keys_trimmed": trimmed,
     }
     return KeyboardCalibration(h, size, (plo, phi), keys, ref.residual_px, float(conf),
                                _player_side(front_img), "auto", details)

@@ -197,3 +197,48 @@ def test_json_document_and_overlay(partial_background):
     green = (ov[..., 1] > 150) & (ov[..., 0] < 80) & (ov[..., 2] < 80)
     assert green.sum() > 1000
     assert kb.pitch_name(60) == "C4" and kb.pitch_name(21) == "A0"
+
+
+@pytest.fixture(scope="module")
+def t13_background():
+    """The median background of a real overhead clip (8 frames) and its MIDI's pitches."""
+    from pandora_data.stages.calibrate import _midi_pitches, sample_frames
+    from tests.conftest import fixture_path
+
+    video = fixture_path("piano/overhead_flipped_t13.wmv")
+    frames = sample_frames(video, 8)
+    bg = kb.background([kb.to_gray(rgb) for _, rgb in frames])
+    return bg, _midi_pitches(fixture_path("piano/overhead_flipped_t13.mid"))
+
+
+def test_real_keyboard_cut_by_the_frame_edge_calibrates(t13_background):
+    """Cut 1.5 % off the frame where A0 is: the walk ran one key past the piano's end ("89 keys
+    seen: more than a piano has"); the visible keys must still calibrate, inside A0..C8."""
+    bg, pitches = t13_background
+    w = bg.shape[1]
+    cut = bg[:, : w - int(0.015 * w)]
+    cal = kb.detect(cut, pitches)
+    lo, hi = cal.pitch_range
+    assert piano.LOWEST_PITCH <= lo and hi <= piano.HIGHEST_PITCH
+    assert hi - lo + 1 >= 80 and cal.confidence >= kb.DEFAULT_MIN_CONFIDENCE
+    assert cal.details["keys_trimmed"] <= 3
+    # the keys left of the cut are where the uncut view puts them (within a fraction of a key)
+    full = kb.detect(bg, pitches)
+    xy = np.array([[0.0, -0.3], [0.0, 0.0], [0.0, 0.3]])
+    err = np.abs(cal.to_image(xy) - full.to_image(xy)).max()
+    assert err < 0.5 * full.details["white_key_px"]
+    line = cal.override_toml()
+    assert line.startswith("keyboard = { corners = [[") and f"lowest_pitch = {lo}" in line
+
+
+def test_real_keyboard_partly_hidden_calibrates(t13_background):
+    """A grey block (a music stand, a hand) over a tenth of the keys: still the whole keyboard."""
+    bg, pitches = t13_background
+    full = kb.detect(bg, pitches)
+    hidden = bg.copy()
+    u = np.array([k.polygon_px[:, 0].mean() for k in full.keys])
+    v = np.concatenate([k.polygon_px[:, 1] for k in full.keys])
+    u0, u1 = np.percentile(u, 45), np.percentile(u, 55)
+    hidden[int(v.min()):int(v.max()) + 1, int(u0):int(u1)] = float(np.median(bg))
+    cal = kb.detect(hidden, pitches)
+    assert cal.pitch_range == full.pitch_range
