@@ -68,7 +68,7 @@ def test_user_errors_are_one_line(shards: Path, tmp_path: Path) -> None:
     assert "GroupNorm" in line
     line = _one_line_error(runner.invoke(app, ["eval", "--checkpoint", str(tmp_path / "nope"),
                                                "--dataset", str(shards)]))
-    assert "missing model.safetensors" in line
+    assert "no such run dir" in line
     line = _one_line_error(runner.invoke(app, ["train", "--dataset", str(shards), "--out",
                                                str(tmp_path / "r2"), "--device", "cuda"])) \
         if not __import__("torch").cuda.is_available() else "no CUDA device"

@@ -137,3 +137,26 @@ def test_prefetch_same_frames_errors_and_early_stop(clip: Path, tmp_path: Path) 
     it = frames.prefetch(frames.iter_frames(clip), depth=1)
     assert next(it)[0] == 0
     it.close()  # stops and joins the decoding thread instead of hanging
+
+
+def test_truncated_video_is_detected(tmp_path: Path) -> None:
+    """Half an mp4 with its index first (as web downloads have it) still opens and decodes fewer
+    frames, silently: its packets against its declared length tell."""
+    whole = tmp_path / "whole.mp4"
+    rng = np.random.default_rng(0)
+    with av.open(str(whole), "w", options={"movflags": "faststart"}) as c:
+        s = c.add_stream("mpeg4", rate=25)
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        for _ in range(75):
+            img = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+            for pk in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pk)
+        for pk in s.encode():
+            c.mux(pk)
+    c = frames.completeness(whole)
+    assert not c.truncated and c.packets == 75
+    half = tmp_path / "half.mp4"
+    half.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    c = frames.completeness(half)
+    assert c.truncated and c.packets < 75 and c.covered_s < 0.75 * c.declared_s
+    assert "of its declared 3.0 s" in c.describe()

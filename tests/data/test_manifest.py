@@ -95,8 +95,8 @@ def test_single_target(tmp_path: Path) -> None:
     _write(tmp_path, "")
     (s,) = manifest.single(str(tmp_path / "midi" / "a.mid"), None)
     assert s.midi_only and s.id == "a"
-    with pytest.raises(PandoraError, match="--midi"):
-        manifest.single(str(tmp_path / "v.mp4"), None)
+    (vo,) = manifest.single(str(tmp_path / "v.mp4"), None)  # video-only: video stages
+    assert vo.video and vo.midi is None and not vo.has_midi and vo.id == "v"
     (v,) = manifest.single(str(tmp_path / "v.mp4"), str(tmp_path / "midi" / "a.mid"))
     assert v.video and not v.midi_only
     with pytest.raises(PandoraError, match="not found"):
@@ -107,3 +107,41 @@ def test_bundled_manifests_load() -> None:
     root = Path(__file__).resolve().parents[2] / "manifests"
     songs = manifest.load(root / "demo.toml")
     assert {s.id for s in songs} == {"twinkle-twinkle", "nocturne"}
+
+
+@pytest.mark.parametrize("url, want", [
+    ("https://www.youtube.com/watch?v=dQw4w9WgXcQ", "yt-dqw4w9wgxcq-"),
+    ("https://youtu.be/dQw4w9WgXcQ?t=3", "yt-dqw4w9wgxcq-"),
+    ("https://m.youtube.com/watch?feature=share&v=abcdefghijk", "yt-abcdefghijk"),
+    ("https://www.youtube.com/shorts/abcdefghijk", "yt-abcdefghijk"),
+    ("https://example.com/media/clip.mp4?sig=1", "clip"),
+])
+def test_single_url_ids_come_from_the_video(url: str, want: str) -> None:
+    """Every watch URL used to become id "watch": different videos then shared a work dir."""
+    (s,) = manifest.single(url, None)
+    assert s.id.startswith(want) and s.id != "watch"
+    assert manifest._ID_RE.match(s.id)
+
+
+def test_single_youtube_ids_differing_in_case_stay_apart() -> None:
+    a = manifest.default_id("https://www.youtube.com/watch?v=abcDEFghijk")
+    b = manifest.default_id("https://www.youtube.com/watch?v=ABCdefghijk")
+    assert a != b and manifest._ID_RE.match(a) and manifest._ID_RE.match(b)
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_non_finite_offset_is_rejected(tmp_path: Path, value: str) -> None:
+    _write(tmp_path, f'[[songs]]\nid = "a"\nmidi = "midi/a.mid"\noffset_s = {value}\n')
+    with pytest.raises(PandoraError, match="offset_s.*finite"):
+        manifest.load(tmp_path / "m.toml")
+
+
+def test_video_only_song_and_song_with_neither(tmp_path: Path) -> None:
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    p = tmp_path / "v.toml"
+    p.write_text('[[songs]]\nid = "v"\nvideo = "v.mp4"\n')
+    (s,) = manifest.load(p)
+    assert s.midi is None and not s.has_midi and not s.midi_only
+    p.write_text('[[songs]]\nid = "v"\n')
+    with pytest.raises(PandoraError, match="field 'midi'.*video-only"):
+        manifest.load(p)
