@@ -377,6 +377,8 @@ def run_songs(
             pool.shutdown()
         except KeyboardInterrupt:
             _stop_workers(pool)
+            with contextlib.suppress(Exception):  # the manager may have had the SIGINT too
+                prog.drain()
             running = [f"song {s}, stage {st}" for s, st in prog.running().items()
                        if s not in by_id]
             raise Interrupted("; ".join(running)) from None

@@ -109,7 +109,8 @@ def test_sigint_with_parallel_songs_stops_the_workers(tmp_path: Path) -> None:
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr
     (line,) = [ln for ln in stderr.splitlines() if ln.startswith("error:")]
-    assert "interrupted (" in line and "stage align" in line and "re-run the same command" in line
+    assert "interrupted (song a, stage " in line and "; song b, stage " in line
+    assert "re-run the same command to resume" in line
 
 
 def test_busy_song_work_dir_says_who_holds_it(tmp_path: Path) -> None:

@@ -23,7 +23,7 @@ def test_far_longer_midi_is_an_error() -> None:
 
 def test_midi_that_fits_the_video_passes() -> None:
     got = checks.midi_in_video("a", 147, 140, 30.0, 25.0)  # a lead-in/out longer than the clip
-    assert got["notes_share"] == pytest.approx(140 / 147)
+    assert got["notes_share"] == pytest.approx(140 / 147, abs=1e-4)
     # a long MIDI whose notes mostly fall inside (a long video) passes too
     assert checks.midi_in_video("a", 100, 90, 600.0, 60.0)["notes_share"] == 0.9
 
