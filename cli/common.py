@@ -21,6 +21,7 @@ import contextlib
 import errno
 import os
 import shutil
+import sys
 import tempfile
 import warnings
 from collections.abc import Iterator
@@ -131,6 +132,33 @@ def fail_on_user_error(exit_code: int = EXIT_USER_ERROR,
         error_line(f"internal error {type(e).__name__}: {e}; re-run with {DEBUG_ENV}=1 for the "
                    "traceback and report it")
         raise typer.Exit(EXIT_FAILED) from None
+
+
+def run_app(app: typer.Typer) -> None:
+    """Runs a console script's Typer app and exits with the shared codes; a usage error (a bad
+    option value, a missing argument) is one ``error:`` line naming the option and pointing at
+    ``--help``, not Click's boxed panel."""
+    try:  # this typer vendors its own click; older ones use the click package
+        from typer._click import exceptions as cx
+    except ImportError:
+        from click import exceptions as cx
+
+    try:
+        rv = app(standalone_mode=False)
+    except cx.NoArgsIsHelpError as e:
+        e.show()  # the help text, as with no arguments before
+        sys.exit(EXIT_USER_ERROR)
+    except cx.UsageError as e:
+        cmd = e.ctx.command_path if e.ctx is not None else Path(sys.argv[0]).name
+        error_line(f"{e.format_message().rstrip('.')}; see `{cmd} --help`")
+        sys.exit(EXIT_USER_ERROR)
+    except cx.ClickException as e:
+        error_line(e.format_message())
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        error_line("interrupted; nothing was started: re-run the same command")
+        sys.exit(EXIT_INTERRUPTED)
+    sys.exit(rv if isinstance(rv, int) else EXIT_OK)
 
 
 def check_output(path: Path | str, option: str, need_mib: float = 0.0, folder: bool = True

@@ -17,6 +17,7 @@ from cli.common import (
     console,
     error_line,
     fail_on_user_error,
+    run_app,
     say,
 )
 
@@ -218,8 +219,12 @@ def validate(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset fold
     """Check a shard dataset: schema, index continuity, NaN/inf, stats vs data."""
     with fail_on_user_error():
         from pandora_data import checks, shards
+        from pandora_data.errors import PandoraError
 
         _check_dataset_dir(shards_dir)
+        if not (shards_dir / "meta" / "info.json").is_file():
+            raise PandoraError(f"{shards_dir}: not a shards folder (no meta/info.json); give "
+                               "the folder written by `pandora-data build --out`")
         problems = checks.shard_files(shards_dir) or shards.validate(shards_dir)
         if problems:
             for p in problems:
@@ -328,7 +333,7 @@ def view(
 def main() -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
-        app()
+        run_app(app)
     except KeyboardInterrupt:  # outside a command (e.g. while importing): nothing was written
         error_line("interrupted; finished work is kept: re-run the same command to resume")
         sys.exit(EXIT_INTERRUPTED)

@@ -17,7 +17,14 @@ from typing import Any
 import typer
 from rich.console import Console
 
-from cli.common import EXIT_FAILED, EXIT_INTERRUPTED, check_output, error_line, fail_on_user_error
+from cli.common import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    check_output,
+    error_line,
+    fail_on_user_error,
+    run_app,
+)
 from cli.common import console as _err  # also silences third-party import noise
 from pandora_data.errors import PandoraError
 
@@ -310,7 +317,7 @@ def finetune(
 def main() -> None:
     """Console-script entry point."""
     try:
-        app()
+        run_app(app)
     except KeyboardInterrupt:  # outside a command (e.g. while importing): nothing was written
         error_line("interrupted; nothing was written: re-run the same command")
         sys.exit(EXIT_INTERRUPTED)

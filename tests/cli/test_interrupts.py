@@ -131,3 +131,36 @@ def test_busy_song_work_dir_says_who_holds_it(tmp_path: Path) -> None:
     p = run_script("pandora-data", "fetch", manifest, "-w", work)  # released: runs
     assert p.returncode == 0, p.stderr
     assert json.loads(lock.read_text())["pid"] != os.getpid()
+
+
+@pytest.mark.slow
+def test_sigint_and_sigkill_in_track_then_resume_are_byte_identical(tmp_path: Path) -> None:
+    """The video side's long stage (MediaPipe on every frame) on a real clip."""
+    from tests.conftest import fixture_path
+
+    video = fixture_path("hands/one_hand_open.mp4")
+    midi = write_midi(tmp_path / "s.mid")
+    m = tmp_path / "clip.toml"
+    m.write_text(f'[[songs]]\nid = "s"\nvideo = "{video}"\nmidi = "{midi}"\n')
+    work = tmp_path / "w"
+    clean = run_script("pandora-data", "track", m, "-w", work)
+    if clean.returncode != 0 and "model" in clean.stderr:
+        pytest.skip(f"hand model unavailable: {clean.stderr.strip()}")
+    assert clean.returncode == 0, clean.stderr
+    want = hashlib.sha256((work / "s" / "hands.parquet").read_bytes()).hexdigest()
+    for sig in (signal.SIGINT, signal.SIGKILL):
+        shutil.rmtree(work)
+        proc = _start("track", m, "-w", work)
+        _when(lambda: (work / "s" / "reports" / "fetch.json").exists(), proc)
+        time.sleep(1.0)  # inside track now
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=_WAIT_S)
+        if proc.returncode == 0:
+            pytest.skip("track finished before the signal (a fast machine): nothing to resume")
+        assert not (work / "s" / "hands.parquet").exists()
+        if sig == signal.SIGINT:
+            assert proc.returncode == 130 and "Traceback" not in stderr, stderr
+            assert "error: interrupted (song s, stage track)" in stderr
+        again = run_script("pandora-data", "track", m, "-w", work)
+        assert again.returncode == 0 and "fetch:skipped" in again.stderr, again.stderr
+        assert hashlib.sha256((work / "s" / "hands.parquet").read_bytes()).hexdigest() == want
