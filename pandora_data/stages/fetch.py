@@ -321,7 +321,8 @@ def extract_audio(video: Path, dest: Path, rate: int = AUDIO_RATE_HZ) -> dict[st
 def _opts(ctx: StageContext) -> tuple[int, float, int]:
     h = int(ctx.opt("fetch.max_height", DEFAULT_MAX_HEIGHT))
     if h <= 0:
-        raise PandoraError(f"fetch.max_height must be a positive number of pixels, got {h}")
+        raise PandoraError(f"--max-height {h} (fetch.max_height): give a positive number of "
+                           "pixels, e.g. --max-height 720")
     return h, float(ctx.opt("fetch.timeout_s", DEFAULT_TIMEOUT_S)), int(
         ctx.opt("fetch.retries", DEFAULT_RETRIES))
 

@@ -116,3 +116,33 @@ def test_flag_options_accept_strings_and_bools(tmp_path: Path) -> None:
     assert [ctx.flag(k, True) for k in ("s.off", "s.no", "s.b")] == [False, False, False]
     assert ctx.flag("s.on", False) and ctx.flag("s.one", False)
     assert ctx.flag("s.missing", True) and not ctx.flag("s.missing", False)
+
+
+def test_song_lock_waits_for_the_holder_then_takes_it(tmp_path: Path) -> None:
+    """With ``lock.wait_s`` a second run waits (saying for whom) instead of skipping the song."""
+    import threading
+    import time
+
+    from pandora_data.errors import SongBusy
+
+    lines: list[str] = []
+    held = threading.Event()
+    release = threading.Event()
+
+    def holder() -> None:
+        with runner.song_lock(tmp_path / "s", "s"):
+            held.set()
+            release.wait(5)
+
+    th = threading.Thread(target=holder)
+    th.start()
+    held.wait(5)
+    with pytest.raises(SongBusy, match=r"in use by pid \d+"):
+        with runner.song_lock(tmp_path / "s", "s", wait_s=0.0):
+            pass
+    threading.Timer(0.3, release.set).start()
+    t0 = time.monotonic()
+    with runner.song_lock(tmp_path / "s", "s", wait_s=10.0, log=lines.append):
+        waited = time.monotonic() - t0
+    th.join()
+    assert 0.2 < waited < 5 and lines and "waiting for pid" in lines[0]
