@@ -216,7 +216,7 @@ def train(
         f" x{summary['world_size']}: loss {summary['final_loss']:.4f}"
         + (f", val {val:.4f}" if val is not None else "")
         + f", {summary['samples_per_s']:.0f} samples/s -> {out}",
-        highlight=False,
+        highlight=False, markup=False,
     )
 
 
@@ -257,10 +257,10 @@ def eval_(
         torch.set_num_threads(threads)
     song_list = [s.strip() for s in songs.split(",") if s.strip()] if songs else None
     result = evaluate(checkpoint, dataset, song_list, ddim_steps, no_residual, video, seed,
-                      device, oracle=oracle, log=lambda m: _err.print(m, highlight=False),
+                      device, oracle=oracle, log=lambda m: _err.print(m, highlight=False, markup=False),
                       split=split)
     _console.print(markdown_table(result), highlight=False, markup=False)
-    _console.print(f"-> {checkpoint / 'eval' / 'eval.json'}", highlight=False)
+    _console.print(f"-> {checkpoint / 'eval' / 'eval.json'}", highlight=False, markup=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -304,14 +304,14 @@ def finetune(
                 "ddim_steps": ddim_steps, "eta": eta, "lr": lr}
     kwargs |= {k: v for k, v in optional.items() if v is not None}
     kwargs["audio"] = audio
-    kwargs["log"] = lambda m: _err.print(m, highlight=False)
+    kwargs["log"] = lambda m: _err.print(m, highlight=False, markup=False)
     result = ft.run(**kwargs)
     if isinstance(result, dict):
         for key, value in result.items():
             if not isinstance(value, dict | list):
-                _console.print(f"{key}: {value}", highlight=False)
+                _console.print(f"{key}: {value}", highlight=False, markup=False)
     elif result is not None:
-        _console.print(result, highlight=False)
+        _console.print(result, highlight=False, markup=False)
 
 
 def main() -> None:
