@@ -485,3 +485,33 @@ def test_bad_input(case: Case, inputs: Inputs, results: dict) -> None:
             assert s in lines[0], f"{s!r} not in the message: {lines[0]}"
     for path in case.absent(inputs):
         assert not Path(path).exists(), f"{path} exists after a failed run"
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path):
+    """A 256 KiB tmpfs (needs root and mount rights; skips otherwise)."""
+    d = tmp_path / "tiny"
+    d.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {p.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], capture_output=True)
+
+
+def test_full_disk_is_found_before_any_work(inputs: Inputs, tiny_disk: Path) -> None:
+    """Free space is checked before the first stage: a full disk is one line, nothing written."""
+    out = tiny_disk / "shards"
+    p = run_script("pandora-data", "build", inputs.song("disk.toml"), "-w", tiny_disk / "w",
+                   "--out", out)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    (line,) = message_lines(p)
+    assert "-w" in line and "MiB free" in line and "free some space or choose another -w" in line
+    assert not (tiny_disk / "w").exists() and not out.exists()
+    p = run_script("pandora", "train", "--dataset", inputs.shards, "--out", tiny_disk / "run")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    (line,) = message_lines(p)
+    assert "--out" in line and "MiB free" in line and not (tiny_disk / "run").exists()
