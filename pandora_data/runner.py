@@ -379,8 +379,9 @@ def run_songs(
             _stop_workers(pool)
             with contextlib.suppress(Exception):  # the manager may have had the SIGINT too
                 prog.drain()
-            running = [f"song {s}, stage {st}" for s, st in prog.running().items()
-                       if s not in by_id]
+            stage_of = prog.running()
+            running = [f"song {s.id}, stage {stage_of[s.id]}" for s in songs
+                       if s.id in stage_of and s.id not in by_id]  # in manifest order
             raise Interrupted("; ".join(running)) from None
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
