@@ -228,11 +228,14 @@ def view(
     workdir: Workdir = _DEFAULT_WORKDIR,
     midi: MidiOpt = None,
     save: Annotated[Path | None, typer.Option("--save", help="Write an .rrd file.")] = None,
-    spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer.")] = False,
-    serve: Annotated[bool, typer.Option("--serve", help="Serve to a web viewer.")] = False,
-    max_frames: Annotated[int | None, typer.Option("--max-frames")] = None,
+    spawn: Annotated[bool, typer.Option(
+        "--spawn", help="Open the native Rerun viewer (needs a display).")] = False,
+    serve: Annotated[bool, typer.Option(
+        "--serve", help="Serve a web viewer on 127.0.0.1 and print its address.")] = False,
+    max_frames: Annotated[int | None, typer.Option(
+        "--max-frames", min=1, help="Only video frames below this (and their steps).")] = None,
 ) -> None:
-    """Log one song's video, landmarks, keys and 3D fingertips to Rerun."""
+    """Log one song to Rerun: video + landmarks, the human and the robot in 3D, notes, F1."""
     with fail_on_user_error():
         from pandora_data import viz
         from pandora_data.errors import PandoraError
@@ -242,19 +245,28 @@ def view(
             raise PandoraError("view: say where to show it: --save out.rrd, --spawn or --serve")
         (s,) = _select(target, midi, [song])
         counts = viz.log_song(s, SongDir.of(workdir, s.id), save=save, spawn=spawn, serve=serve,
-                              max_frames=max_frames)
-        keep = counts.pop("recording", None)  # the gRPC server lives as long as this object
-        console.print(f"logged {s.id}: {json.dumps(counts, default=str)}"
+                              max_frames=max_frames, log=console.print)
+        viewer = counts.pop("viewer", None)
+        entities = counts.pop("entities", [])
+        web_url = counts.pop("web_url", None)
+        console.print(f"logged {s.id}: {len(entities)} entities, {json.dumps(counts)}"
                       + (f" -> {save}" if save else ""))
-        if serve:
+        if viewer is not None:
+            import signal
             import time
 
-            console.print(f"serving at {counts.get('uri', '?')}; Ctrl-C to stop")
+            def stop(*_: object) -> None:
+                raise KeyboardInterrupt
+
+            signal.signal(signal.SIGTERM, stop)  # `kill` stops the server too, not only Ctrl-C
+            console.print(f"open {web_url} in a browser (served on 127.0.0.1 only; Ctrl-C stops)")
             try:
-                while True:
+                while viewer.process.poll() is None:
                     time.sleep(1)
             except KeyboardInterrupt:
-                del keep
+                pass
+            finally:
+                viewer.stop()
 
 
 def main() -> None:
