@@ -261,7 +261,10 @@ def _log_all(rec_raw: Any, song: Song, wd: SongDir, max_frames: int | None,
                            f"for song {song.id!r} first")
     pitches = ((int(notes.pitch.min()), int(notes.pitch.max())) if notes is not None
                and len(notes.pitch) else (piano.LOWEST_PITCH, piano.HIGHEST_PITCH))
+    rate = schema.CONTROL_RATE_HZ
+    if clock.frame_time is not None and len(clock.frame_time) > 1:
+        rate = 1.0 / float(np.median(np.diff(clock.frame_time)))
     rec_raw.send_blueprint(layout.blueprint(rec.paths, roll_start_s=clock.shift_s,
-                                            roll_pitches=pitches))
+                                            roll_pitches=pitches, frame_rate_hz=rate))
     counts["entities"] = sorted(rec.paths)
     return counts

@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from pandora_data import piano
+from pandora_data import piano, schema
 from pandora_data.viz import music, scene3d, series, video
 from pandora_data.viz.timeline import FRAME, STEP, TIME
 
@@ -34,28 +34,29 @@ _ROLL_MARGIN_KEYS = 3
 _EYE_M = (0.55, 0.0, 0.75)
 _LOOK_AT_M = (-0.05, 0.0, 0.0)
 _BACKGROUND_RGB = (48, 50, 58)
-_TIMELINE_RATE_HZ = 20.0  # sequence timelines: steps at 20 Hz, frames roughly so
 
 
-def _window(rrb: Any, start_s: float, end_s: float) -> list[Any]:
-    """The same window on every timeline (sequence timelines in steps of 1/20 s)."""
+def _window(rrb: Any, start_s: float, end_s: float, frame_rate_hz: float) -> list[Any]:
+    """The same window on every timeline (steps at the control rate, frames at the video's)."""
     ranges = [rrb.VisibleTimeRange(TIME, start=rrb.TimeRangeBoundary.cursor_relative(
         seconds=start_s), end=rrb.TimeRangeBoundary.cursor_relative(seconds=end_s))]
-    for name in (STEP, FRAME):
+    for name, rate in ((STEP, schema.CONTROL_RATE_HZ), (FRAME, frame_rate_hz)):
         ranges.append(rrb.VisibleTimeRange(name, start=rrb.TimeRangeBoundary.cursor_relative(
-            seq=round(start_s * _TIMELINE_RATE_HZ)), end=rrb.TimeRangeBoundary.cursor_relative(
-            seq=round(end_s * _TIMELINE_RATE_HZ))))
+            seq=round(start_s * rate)), end=rrb.TimeRangeBoundary.cursor_relative(
+            seq=round(end_s * rate))))
     return ranges
 
 
 def blueprint(paths: Iterable[str], roll_start_s: float = 0.0,
-              roll_pitches: tuple[int, int] = (piano.LOWEST_PITCH, piano.HIGHEST_PITCH)) -> Any:
+              roll_pitches: tuple[int, int] = (piano.LOWEST_PITCH, piano.HIGHEST_PITCH),
+              frame_rate_hz: float = schema.CONTROL_RATE_HZ) -> Any:
     """The blueprint for a recording holding ``paths`` (entity paths logged).
 
     Args:
         paths: the entity paths logged.
         roll_start_s: video time (s) the piano roll opens on.
         roll_pitches: lowest and highest MIDI pitch the roll opens on.
+        frame_rate_hz: the video's frame rate (trails on the frame timeline).
     """
     import rerun.blueprint as rrb
 
@@ -64,13 +65,14 @@ def blueprint(paths: Iterable[str], roll_start_s: float = 0.0,
     def has(prefix: str) -> bool:
         return any(p == prefix or p.startswith(prefix + "/") for p in paths)
 
-    trail = rrb.VisibleTimeRanges(_window(rrb, -TRAIL_S, 0.0))
+    trail = rrb.VisibleTimeRanges(_window(rrb, -TRAIL_S, 0.0, frame_rate_hz))
     top = []
     if has(video.ASSET) or has(f"{video.VIDEO}/hands"):
         top.append(rrb.Spatial2DView(origin=video.VIDEO, name="video"))
     top.append(rrb.Spatial3DView(
         origin=scene3d.SCENE, name="3D: human, robot, keyboard",
-        overrides={p: trail for p in sorted(paths) if p.endswith("/" + scene3d.TRAIL_SUFFIX)},
+        overrides={"/" + p.lstrip("/"): trail for p in sorted(paths)
+                   if p.endswith("/" + scene3d.TRAIL_SUFFIX)},
         eye_controls=rrb.EyeControls3D(position=_EYE_M, look_target=_LOOK_AT_M,
                                        eye_up=(0.0, 0.0, 1.0)),
         background=_BACKGROUND_RGB))
@@ -96,7 +98,7 @@ def blueprint(paths: Iterable[str], roll_start_s: float = 0.0,
                       ("f1", "F1 and sustain")):
         path = f"{series.PLOTS}/{sub}"
         if has(path):
-            contents = [f"{path}/**", f"{path}"]
+            contents = [f"{path}/**"]
             if sub == "f1":
                 contents.append(f"{series.PLOTS}/sustain")
             # Ten fingers' legend would cover a small plot; hovering names each line.
