@@ -31,8 +31,8 @@ _ROW_SHARES = (3.0, 1.4, 1.6)
 _ROLL_MARGIN_KEYS = 3
 # The 3D eye: above the player's side of the keyboard (+x), looking at the keys, so that low
 # pitches are on the left as the player sees them.
-_EYE_M = (0.55, 0.0, 0.75)
-_LOOK_AT_M = (-0.05, 0.0, 0.0)
+_EYE_M = (0.38, 0.0, 0.55)
+_LOOK_AT_M = (-0.04, 0.0, 0.02)
 _BACKGROUND_RGB = (48, 50, 58)
 
 
@@ -88,11 +88,8 @@ def blueprint(paths: Iterable[str], roll_start_s: float = 0.0,
                          music.roll_y([roll_pitches[0] - _ROLL_MARGIN_KEYS])[0]))))
         shares.append(_ROW_SHARES[1])
     plots = []
-    # The x axis follows the cursor on video_time (the default timeline); on a sequence
-    # timeline the offsets (in ns) exceed any song, so the whole song shows.
-    axis = rrb.TimeAxis(view_range=rrb.TimeRange(
-        start=rrb.TimeRangeBoundary.cursor_relative(seconds=PLOT_WINDOW_S[0]),
-        end=rrb.TimeRangeBoundary.cursor_relative(seconds=PLOT_WINDOW_S[1])))
+    # Only a window around the cursor is queried: a scrolling plot (Rerun's fixed-window plot).
+    window = rrb.VisibleTimeRanges(_window(rrb, *PLOT_WINDOW_S, frame_rate_hz))
     for sub, name in (("height", "fingertip height (m)"), ("ik_error_mm", "IK error (mm)"),
                       ("tracking_error_mm", "tracking error, sim vs target (mm)"),
                       ("f1", "F1 and sustain")):
@@ -104,7 +101,7 @@ def blueprint(paths: Iterable[str], roll_start_s: float = 0.0,
             # Ten fingers' legend would cover a small plot; hovering names each line.
             legend = rrb.PlotLegend(visible=sub == "f1")
             plots.append(rrb.TimeSeriesView(origin="/", contents=contents, name=name,
-                                            axis_x=axis, plot_legend=legend))
+                                            time_ranges=window, plot_legend=legend))
     if has(music.NOTE_EVENTS):
         plots.append(rrb.TextLogView(origin=music.NOTE_EVENTS, name="notes (onsets)"))
     if plots:

@@ -325,3 +325,16 @@ def test_read_robot_names_a_missing_column(tmp_path):
     tables.write_table(wd.retarget_extra, {"frame_index": np.arange(3)})
     with pytest.raises(PandoraError, match="lacks column.*retarget --force"):
         tracks.read_robot(wd)
+
+
+def test_an_h264_mp4_is_referenced_as_it_is(tmp_path):
+    src = T13.parent / "overhead_scarlatti.mp4"
+    if not src.exists():
+        pytest.skip(f"{src} not available (../shared/fixtures)")
+    from pandora_data.viz import video
+
+    wd = SongDir.of(tmp_path, "s")
+    wd.video_path("mp4").parent.mkdir(parents=True)
+    wd.video_path("mp4").symlink_to(src)
+    assert video.playable_video(wd, log=lambda _: None) == wd.video_path("mp4")
+    assert not (wd.root / "scratch" / "view" / "video.mp4").exists()
