@@ -116,13 +116,13 @@ def log_song(song: Song, wd: SongDir, save: Path | None = None, spawn: bool = Fa
                 try:
                     rec.set_sinks(rr.FileSink(str(tmp)), *live_sinks)
                     counts.update(_log_all(rec, song, wd, max_frames, log))
-                    _flush(rec)
+                    _flush(rec, viewers)
                 finally:
                     rec.disconnect()  # closes the file (footer) before the rename or removal
         else:
             rec.set_sinks(*live_sinks)
             counts.update(_log_all(rec, song, wd, max_frames, log))
-            _flush(rec)
+            _flush(rec, viewers)
             rec.disconnect()
     except BaseException:
         for v in viewers:
@@ -136,12 +136,16 @@ def log_song(song: Song, wd: SongDir, save: Path | None = None, spawn: bool = Fa
     return counts
 
 
-def _flush(rec: Any) -> None:
+def _flush(rec: Any, viewers: list[live.Viewer]) -> None:
     try:
         rec.flush(timeout_sec=_FLUSH_S)
     except Exception as e:  # noqa: BLE001 - the bindings raise plain RuntimeErrors
+        gone = [v for v in viewers if v.process.poll() is not None]
+        if gone:
+            raise PandoraError(f"view: the Rerun viewer exited ({gone[0].why()}); "
+                               f"{live.HINT}") from None
         raise PandoraError(f"view: the viewer did not take the recording within {_FLUSH_S:.0f} s "
-                           f"({e}); use --save OUT.rrd") from None
+                           f"({str(e)[:200]}); {live.HINT}") from None
 
 
 class _Logged:

@@ -8,8 +8,10 @@ recording for viewers that connect later) and the web viewer both listen on loop
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -17,6 +19,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 from pandora_data.errors import PandoraError
@@ -25,7 +28,8 @@ LOOPBACK = "127.0.0.1"
 _READY_S = 20.0  # a viewer that does not listen by then is not coming up
 _POLL_S = 0.1
 _DISPLAY_VARS = ("DISPLAY", "WAYLAND_DISPLAY")
-_HINT = "use --serve (web viewer in a browser) or --save OUT.rrd"
+HINT = "use --serve (web viewer in a browser) or --save OUT.rrd"
+_WHY_CHARS = 200
 
 
 @dataclass
@@ -41,14 +45,34 @@ class Viewer:
     process: subprocess.Popen
     grpc_url: str
     web_url: str | None = None
+    log: Any = None  # the process's stdout + stderr (a temporary file)
 
     def stop(self) -> None:
+        """Ends the viewer: its whole process group (the venv's ``rerun`` is a Python wrapper
+        that runs the real binary as a child)."""
         if self.process.poll() is None:
-            self.process.terminate()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.process.pid, signal.SIGTERM)
             try:
                 self.process.wait(timeout=5)
             except subprocess.TimeoutExpired:
-                self.process.kill()
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.process.pid, signal.SIGKILL)
+                self.process.wait()
+
+    def why(self) -> str:
+        """The last clause of the viewer's last output line, e.g. why it exited."""
+        return _last_clause(self.log, self.process.returncode)
+
+
+def _last_clause(log: Any, returncode: int | None) -> str:
+    if log is None:
+        return f"exit code {returncode}"
+    log.seek(0)
+    lines = [ln for ln in log.read().decode(errors="replace").splitlines() if ln.strip()]
+    # The last line's last clause says why ("Failed to open connection to X server").
+    why = lines[-1].rsplit(": ", 1)[-1].strip() if lines else f"exit code {returncode}"
+    return why.split(". ", 1)[0][:_WHY_CHARS]  # its first sentence
 
 
 def rerun_executable() -> Path:
@@ -64,7 +88,7 @@ def rerun_executable() -> Path:
     if found:
         return Path(found)
     raise PandoraError(f"view: no Rerun viewer executable (looked in {here.parent} and on PATH); "
-                       "reinstall rerun-sdk in this environment, or " + _HINT)
+                       "reinstall rerun-sdk in this environment, or " + HINT)
 
 
 def _free_port() -> int:
@@ -73,7 +97,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _start(args: list[str], what: str, port: int) -> subprocess.Popen:
+def _start(args: list[str], what: str, port: int) -> tuple[subprocess.Popen, Any]:
     log = tempfile.TemporaryFile()
     env = {**os.environ, "RERUN_APP_ONLY": "true"}  # as rerun's own spawn: no analytics prompt
     proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
@@ -81,20 +105,16 @@ def _start(args: list[str], what: str, port: int) -> subprocess.Popen:
     deadline = time.monotonic() + _READY_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            log.seek(0)
-            lines = [ln for ln in log.read().decode(errors="replace").splitlines() if ln.strip()]
-            # The last line's last clause says why ("Failed to open connection to X server").
-            why = lines[-1].rsplit(": ", 1)[-1].strip() if lines else (
-                f"exit code {proc.returncode}")
-            raise PandoraError(f"view: the Rerun {what} exited at start ({why[:200]}); {_HINT}")
+            why = _last_clause(log, proc.returncode)
+            raise PandoraError(f"view: the Rerun {what} exited at start ({why}); {HINT}")
         with socket.socket() as s:
             s.settimeout(_POLL_S)
             if s.connect_ex((LOOPBACK, port)) == 0:
-                return proc
+                return proc, log
         time.sleep(_POLL_S)
-    proc.terminate()
+    Viewer(proc, "").stop()
     raise PandoraError(f"view: the Rerun {what} did not listen on port {port} within "
-                       f"{_READY_S:.0f} s; {_HINT}")
+                       f"{_READY_S:.0f} s; {HINT}")
 
 
 def spawn_viewer() -> Viewer:
@@ -105,11 +125,11 @@ def spawn_viewer() -> Viewer:
     """
     if sys.platform.startswith("linux") and not any(os.environ.get(v) for v in _DISPLAY_VARS):
         raise PandoraError("view --spawn: no display for the Rerun viewer (DISPLAY and "
-                           f"WAYLAND_DISPLAY are unset); {_HINT}")
+                           f"WAYLAND_DISPLAY are unset); {HINT}")
     exe = rerun_executable()
     port = _free_port()
-    proc = _start([str(exe), "--port", str(port), "--expect-data-soon"], "viewer", port)
-    return Viewer(proc, f"rerun+http://{LOOPBACK}:{port}/proxy")
+    proc, log = _start([str(exe), "--port", str(port), "--expect-data-soon"], "viewer", port)
+    return Viewer(proc, f"rerun+http://{LOOPBACK}:{port}/proxy", log=log)
 
 
 def serve_web() -> Viewer:
@@ -120,7 +140,8 @@ def serve_web() -> Viewer:
     """
     exe = rerun_executable()
     port, web_port = _free_port(), _free_port()
-    proc = _start([str(exe), "--serve-web", "--bind", LOOPBACK, "--port", str(port),
-                   "--web-viewer-port", str(web_port)], "web viewer server", web_port)
+    proc, log = _start([str(exe), "--serve-web", "--bind", LOOPBACK, "--port", str(port),
+                        "--web-viewer-port", str(web_port)], "web viewer server", web_port)
     grpc = f"rerun+http://{LOOPBACK}:{port}/proxy"
-    return Viewer(proc, grpc, f"http://{LOOPBACK}:{web_port}/?url={quote(grpc, safe='')}")
+    return Viewer(proc, grpc, f"http://{LOOPBACK}:{web_port}/?url={quote(grpc, safe='')}",
+                  log=log)

@@ -5,6 +5,7 @@ Rerun's chunk API: entity paths, row counts, and every timeline on every row."""
 from __future__ import annotations
 
 import os
+import socket
 import time
 import urllib.request
 from collections import Counter, defaultdict
@@ -318,6 +319,9 @@ def test_serve_binds_loopback_and_prints_the_address(demo_workdir):
     finally:
         viewer.stop()
     assert viewer.process.poll() is not None
+    port = int(url.split(":")[2].split("/")[0])
+    with socket.socket() as s:  # the server itself is gone, not only the venv's wrapper script
+        assert s.connect_ex((live.LOOPBACK, port)) != 0
 
 
 def test_read_robot_names_a_missing_column(tmp_path):
