@@ -300,11 +300,14 @@ def view(
     workdir: Workdir = _DEFAULT_WORKDIR,
     midi: MidiOpt = None,
     save: Annotated[Path | None, typer.Option("--save", help="Write an .rrd file.")] = None,
-    spawn: Annotated[bool, typer.Option("--spawn", help="Open the Rerun viewer.")] = False,
-    serve: Annotated[bool, typer.Option("--serve", help="Serve to a web viewer.")] = False,
-    max_frames: Annotated[int | None, typer.Option("--max-frames")] = None,
+    spawn: Annotated[bool, typer.Option(
+        "--spawn", help="Open the native Rerun viewer (needs a display).")] = False,
+    serve: Annotated[bool, typer.Option(
+        "--serve", help="Serve a web viewer on 127.0.0.1 and print its address.")] = False,
+    max_frames: Annotated[int | None, typer.Option(
+        "--max-frames", min=1, help="Only video frames below this (and their steps).")] = None,
 ) -> None:
-    """Log one song's video, landmarks, keys and 3D fingertips to Rerun."""
+    """Log one song to Rerun: video + landmarks, the human and the robot in 3D, notes, F1."""
     with fail_on_user_error():
         from pandora_data import viz
         from pandora_data.errors import PandoraError
@@ -316,18 +319,28 @@ def view(
         if save is not None:
             check_output(save, "--save", _SAVE_MIN_FREE_MIB, folder=False)
         counts = viz.log_song(s, SongDir.of(workdir, s.id), save=save, spawn=spawn, serve=serve,
-                              max_frames=max_frames)
-        keep = counts.pop("recording", None)  # the gRPC server lives as long as this object
-        say(f"logged {s.id}: {json.dumps(counts, default=str)}" + (f" -> {save}" if save else ""))
-        if serve:
+                              max_frames=max_frames, log=say)
+        viewer = counts.pop("viewer", None)
+        entities = counts.pop("entities", [])
+        web_url = counts.pop("web_url", None)
+        say(f"logged {s.id}: {len(entities)} entities, {json.dumps(counts)}"
+            + (f" -> {save}" if save else ""))
+        if viewer is not None:
+            import signal
             import time
 
-            say(f"serving at {counts.get('uri', '?')}; Ctrl-C to stop")
+            def stop(*_: object) -> None:
+                raise KeyboardInterrupt
+
+            signal.signal(signal.SIGTERM, stop)  # `kill` stops the server too, not only Ctrl-C
+            say(f"open {web_url} in a browser (served on 127.0.0.1 only; Ctrl-C stops)")
             try:
-                while True:
+                while viewer.process.poll() is None:
                     time.sleep(1)
             except KeyboardInterrupt:
-                del keep
+                pass
+            finally:
+                viewer.stop()
 
 
 def main() -> None:
