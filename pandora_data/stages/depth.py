@@ -546,7 +546,7 @@ def _read_keyboard(path: Path) -> dict[str, Any]:
         np.linalg.inv(H)
     except (OSError, ValueError, KeyError, TypeError, np.linalg.LinAlgError) as e:
         raise StageError(f"{path}: not a usable keyboard calibration ({e}); re-run calibrate "
-                         "(pandora-data build --force --stage calibrate)") from None
+                         "(pandora-data calibrate --only --force)") from None
     return kb
 
 
