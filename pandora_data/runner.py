@@ -1,8 +1,10 @@
-"""Stage runner: stage order, skip-by-hash, local/Ray executors, progress, per-song failure isolation.
+"""Stage runner: stage order, skip-by-hash, per-song failure isolation.
 
 A stage is a module in :mod:`pandora_data.stages` exposing ``STAGE = StageSpec(...)``. The runner
-hashes the files and parameters a stage declares as inputs; when a song's report for that stage
-records the same hashes and every declared output exists, the stage is skipped. The report is written
+hashes the files and parameters a stage declares as inputs, and its code (the stage's ``VERSION``
+and the source of its modules); when a song's report for that stage records the same hashes and
+every declared output exists, the stage is skipped. Where the songs run (this process, worker
+processes, Ray) is an executor's job (:mod:`pandora_data.executors`). The report is written
 last, after all outputs have been renamed into place, so it marks a finished stage.
 """
 
@@ -10,18 +12,19 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import importlib.util
 import json
-import multiprocessing as mp
 import platform
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
 from pandora_data.errors import PandoraError
+from pandora_data.executors import SongResult, make_executor
 from pandora_data.manifest import Song
 from pandora_data.workdir import SongDir, clean_temporaries, file_hash, text_hash, write_json
 
@@ -30,7 +33,6 @@ _VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopia
                      "librosa", "pyarrow", "av", "yt-dlp", "torch")
 REPORT_VERSION = 1
 _C = TypeVar("_C")
-_POLL_S = 0.2  # how often the parent refreshes progress from worker messages
 
 
 ProgressFn = Callable[[str, int | None, int], None]  # (description, total or None, advance)
@@ -85,6 +87,10 @@ class StageSpec:
         params: named parameters that change the output (hashed with the inputs).
         outputs: files that must exist for the stage to count as finished.
         applies: False where the stage has nothing to do for a song (e.g. track on MIDI-only).
+        version: the stage's ``VERSION``, bumped by hand when its output changes for the same
+            inputs and params; part of the skip-by-hash key.
+        code: modules whose source is the stage's algorithm (the stage module is always
+            included); their content hash is part of the key too, so an upgrade reruns the stage.
     """
 
     name: str
@@ -93,6 +99,8 @@ class StageSpec:
     outputs: Callable[[StageContext], list[Path]]
     params: Callable[[StageContext], dict[str, Any]] = lambda ctx: {}
     applies: Callable[[Song], bool] = lambda song: True
+    version: int = 1
+    code: tuple[str, ...] = ()
 
 
 def load_stage(name: str) -> StageSpec:
@@ -127,7 +135,23 @@ def _input_hashes(spec: StageSpec, ctx: StageContext) -> dict[str, Any]:
             hashes[key] = {"path": str(p), "hash": file_hash(p)}
     params = spec.params(ctx)
     hashes["params"] = {"value": params, "hash": text_hash(json.dumps(params, sort_keys=True))}
+    hashes["code"] = code_key(spec)
     return hashes
+
+
+def code_key(spec: StageSpec) -> dict[str, Any]:
+    """The stage's code in the skip-by-hash key: its VERSION and its modules' source hashes."""
+    modules = sorted({f"pandora_data.stages.{spec.name}", *spec.code})
+    sources = {m: _source_hash(m) for m in modules}
+    return {"version": spec.version, "modules": sources,
+            "hash": text_hash(json.dumps([spec.version, sources], sort_keys=True))}
+
+
+@cache
+def _source_hash(module: str) -> str | None:
+    found = importlib.util.find_spec(module)
+    origin = found.origin if found is not None else None
+    return file_hash(origin) if origin and Path(origin).is_file() else None
 
 
 def _same_inputs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
@@ -180,14 +204,6 @@ def stages_through(last: str) -> list[str]:
     return list(STAGE_ORDER[: STAGE_ORDER.index(last) + 1])
 
 
-@dataclass
-class SongResult:
-    song: str
-    ok: bool
-    reports: dict[str, dict] = field(default_factory=dict)
-    error: str = ""
-
-
 def _run_song(song: Song, workdir: str, stages: Sequence[str], options: dict, force: bool,
               queue: Any = None) -> SongResult:
     """Runs ``stages`` for one song; never raises (errors become the result)."""
@@ -238,42 +254,6 @@ def run_songs(
         jobs: worker processes for the local executor (1 = in this process).
         executor: "local" or "ray" (Ray tasks per song; ``options['ray.address']`` to join a cluster).
     """
-    options = dict(options or {})
-    workdir = str(workdir)
-    if executor == "ray":
-        from pandora_data.scale import run_songs_ray
-
-        return run_songs_ray(songs, workdir, stages, options, force, _run_song,
-                             show_progress=show_progress)
-    if executor != "local":
-        raise PandoraError(f"unknown executor {executor!r}; use 'local' or 'ray'")
-    from pandora_data.progress import SongProgress
-
-    with SongProgress(len(songs), enabled=show_progress) as prog:
-        if jobs <= 1:
-            results = []
-            for s in songs:
-                prog.start_song(s.id)
-                results.append(_run_song(s, workdir, stages, options, force, prog.queue))
-                prog.drain()
-                prog.finish_song(s.id, results[-1].ok)
-            return results
-        ctx = mp.get_context("spawn")
-        mgr = ctx.Manager()
-        queue = mgr.Queue()
-        prog.queue = queue
-        by_id: dict[str, SongResult] = {}
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futs = {pool.submit(_run_song, s, workdir, list(stages), options, force, queue): s
-                    for s in songs}
-            pending = set(futs)
-            while pending:
-                done, pending = wait(pending, timeout=_POLL_S)
-                prog.drain()
-                for f in done:
-                    r = f.result()
-                    by_id[r.song] = r
-                    prog.finish_song(r.song, r.ok)
-            prog.drain()
-        mgr.shutdown()
-        return [by_id[s.id] for s in songs]
+    return make_executor(executor, jobs).run(songs, str(workdir), list(stages),
+                                             dict(options or {}), force, _run_song,
+                                             show_progress=show_progress)

@@ -1,6 +1,7 @@
 """Ray executor for the stage runner: one Ray task per song, same code path as local runs.
 
-``runner.run_songs(..., executor="ray")`` hands its songs here. Each song becomes one Ray task that
+``runner.run_songs(..., executor="ray")`` hands its songs here (through
+:class:`pandora_data.executors.RayExecutor`). Each song becomes one Ray task that
 runs ``run_song_fn`` (``runner._run_song``) for its stages in order, exactly as a local worker
 process would, so skip-by-hash, atomic outputs, reports and per-song failure isolation are the
 same. Results come back in manifest order.
@@ -32,6 +33,7 @@ from typing import Any
 
 import pandora_data
 from pandora_data.errors import PandoraError
+from pandora_data.executors import SongResult
 from pandora_data.manifest import Song
 
 _INSTALL_HINT = "--executor ray needs Ray: pip install 'pandora[scale]'"
@@ -164,7 +166,7 @@ def run_songs_ray(
     force: bool,
     run_song_fn: Callable[..., Any],
     show_progress: bool = True,
-) -> list[Any]:
+) -> list[SongResult]:
     """Runs ``stages`` for every song as one Ray task per song; results in manifest order.
 
     Args:
@@ -177,7 +179,7 @@ def run_songs_ray(
         show_progress: draw the songs/frames progress bars.
 
     Returns:
-        One ``runner.SongResult`` per song, in the order of ``songs``.
+        One :class:`SongResult` per song, in the order of ``songs``.
 
     Raises:
         PandoraError: Ray is not installed.
@@ -186,7 +188,6 @@ def run_songs_ray(
     from ray.util.queue import Queue
 
     from pandora_data.progress import SongProgress
-    from pandora_data.runner import SongResult
 
     if not songs:
         return []
@@ -200,7 +201,7 @@ def run_songs_ray(
         remote_queue = Queue(actor_options={"num_cpus": 0})
         refs = {task.remote(run_song_fn, s, workdir, list(stages), options, force,
                             remote_queue): s for s in songs}
-        by_id: dict[str, Any] = {}
+        by_id: dict[str, SongResult] = {}
         with SongProgress(len(songs), enabled=show_progress) as prog:
             prog.queue = _DrainingQueue(remote_queue)
             for s in songs:

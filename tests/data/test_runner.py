@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -116,3 +117,26 @@ def test_flag_options_accept_strings_and_bools(tmp_path: Path) -> None:
     assert [ctx.flag(k, True) for k in ("s.off", "s.no", "s.b")] == [False, False, False]
     assert ctx.flag("s.on", False) and ctx.flag("s.one", False)
     assert ctx.flag("s.missing", True) and not ctx.flag("s.missing", False)
+
+
+def test_a_new_stage_version_or_changed_code_reruns_the_stage(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    s = _song(tmp_path, "a")
+    ctx = StageContext(song=s, wd=SongDir.of(tmp_path / "w", "a"))
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    monkeypatch.setattr(runner, "load_stage", lambda name: dataclasses.replace(SPEC, version=2))
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    # The same version with an edited algorithm module: its source hash changes the key.
+    mod = tmp_path / "algo_mod.py"
+    mod.write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = dataclasses.replace(SPEC, version=2, code=("algo_mod",))
+    monkeypatch.setattr(runner, "load_stage", lambda name: spec)
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    mod.write_text("X = 2\n")
+    runner._source_hash.cache_clear()
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
