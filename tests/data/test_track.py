@@ -16,7 +16,7 @@ from pandora_data.manifest import Song
 from pandora_data.runner import StageContext
 from pandora_data.stages import track
 from pandora_data.tables import HAND_SIDES, read_table
-from pandora_data.vision import hands, models
+from pandora_data.vision import hands, landmarker, models
 from pandora_data.workdir import SongDir
 
 FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures"
@@ -145,7 +145,7 @@ def test_one_euro_smooths_jitter_and_follows_motion() -> None:
 
 def test_segments_cover_contiguously() -> None:
     for n, jobs in [(10, 3), (7, 1), (3, 8), (1000, 4)]:
-        segs = track.segments(n, jobs)
+        segs = landmarker.segments(n, jobs)
         assert segs[0][0] == 0 and segs[-1][1] == n
         assert all(a[1] == b[0] for a, b in zip(segs, segs[1:], strict=False))
         assert len(segs) == min(jobs, n)
@@ -254,8 +254,8 @@ def test_one_hand_clip_stage(tmp_path: Path, model_path: Path) -> None:
 def test_piano_clip_two_hands_and_sides(name: str, right_is_left_in_image: bool,
                                         model_path: Path) -> None:
     n, start = 90, 30  # t13's hands come into view during its first 26 frames
-    raw = track.detect_segment(_fixture(name), model_path, start=start, stop=start + n)
-    res = track.label_tracks(raw, track.DEFAULT_MAX_GAP_FRAMES, hands.OneEuroParams())
+    raw = landmarker.detect_segment(_fixture(name), model_path, start=start, stop=start + n)
+    res = hands.label_tracks(raw, track.TrackConfig.max_gap_frames, hands.OneEuroParams())
     assert len(raw.frame_index) == n
     assert res.frames_with_hands["2"] / n >= 0.95, res.frames_with_hands
     both = res.sides["left"].present & res.sides["right"].present
