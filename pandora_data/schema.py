@@ -26,10 +26,22 @@ GOAL_DIM = NUM_KEYS + 1  # 88 keys + sustain.
 N_STEPS_LOOKAHEAD = 10  # RoboPianist default: goal obs holds the current step + 10 ahead.
 NUM_FINGERS = 10
 FINGERS_PER_HAND = NUM_FINGERS // 2  # thumb first: finger % FINGERS_PER_HAND == 0 is a thumb
+# RoboPianist's hand numbering: fingers 0-4 are the right hand (hand 0), 5-9 the left (hand 1).
+HAND_OF_SIDE = {"right": 0, "left": 1}
 HAND_JOINTS = 26  # robopianist ShadowHand joints_pos observable, per hand.
 HAND_ACTIONS = 22  # 20 actuators (coupled J1+J2 tendons) + forearm tx, ty, per hand.
 ACTION_DIM = 2 * HAND_ACTIONS + 1  # right hand, left hand, sustain (RoboPianist's order).
 STATE_DIM = 2 * HAND_JOINTS  # right hand joints, then left hand joints.
+
+
+def hand_fingers(hand: int) -> slice:
+    """The finger indices of ``hand`` (0 right, 1 left), thumb to little, as a slice."""
+    return slice(hand * FINGERS_PER_HAND, (hand + 1) * FINGERS_PER_HAND)
+
+
+def is_thumb(finger: int | np.ndarray) -> bool | np.ndarray:
+    """Whether RoboPianist finger index ``finger`` (0-9, or an array of them) is a thumb."""
+    return finger % FINGERS_PER_HAND == 0
 
 
 @dataclass(frozen=True)

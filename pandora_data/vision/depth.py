@@ -2,7 +2,7 @@
 
 A backend turns RGB frames into per-pixel *relative* depth maps at full frame resolution. Relative
 means known only up to an affine map (scale and shift), so the depth stage calibrates every map
-against the keyboard, whose geometry is known (see :mod:`pandora_data.stages.depth`).
+against the keyboard, whose geometry is known (see :mod:`pandora_data.vision.depth_fit`).
 
 Backends:
     ``plane``           no network, no weights: the depth stage uses MediaPipe's landmark depth and

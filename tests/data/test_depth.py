@@ -15,6 +15,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.manifest import Song
 from pandora_data.runner import StageContext
 from pandora_data.stages import depth as stage
+from pandora_data.vision import camera, depth_fit, lifting
 from pandora_data.vision import depth as backends
 from pandora_data.workdir import SongDir, write_json
 from tests.conftest import write_noise_video
@@ -24,7 +25,7 @@ FOCAL = 0.8 * W
 TILT_DEG = 25.0
 CAM_CENTER = np.array([0.42, 0.0, 0.75])  # on the player's side, above the keys (piano frame, m)
 WHITE_TOP = 0.0225
-HALF_T = stage.FINGER_HALF_THICKNESS_M
+HALF_T = lifting.FINGER_HALF_THICKNESS_M
 
 
 # -- a synthetic pinhole scene -------------------------------------------------------------
@@ -114,37 +115,37 @@ def _scene(noise: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 # -- camera ------------------------------------------------------------------------------------
 def test_camera_from_homography_recovers_focal_and_centre():
-    cam = stage.camera_from_homography(_homography(), (W, H), WHITE_TOP)
+    cam = camera.camera_from_homography(_homography(), (W, H), WHITE_TOP)
     assert cam is not None and cam.focal_source == "homography"
     assert cam.K[0, 0] == pytest.approx(FOCAL, rel=0.02)
     np.testing.assert_allclose(cam.center, CAM_CENTER, atol=0.01)
     assert cam.tilt_deg == pytest.approx(TILT_DEG, abs=0.5)
     # parallax: a pad pixel lifted to its true height lands on the true point
     uv, _ = _project(PADS)
-    xy = stage.apply_homography(_homography(), uv)
-    p = stage.lift_to_height(xy, PADS[:, 2], WHITE_TOP, cam)
+    xy = camera.apply_homography(_homography(), uv)
+    p = camera.lift_to_height(xy, PADS[:, 2], WHITE_TOP, cam)
     np.testing.assert_allclose(p, PADS, atol=2e-3)
 
 
 def test_overhead_homography_uses_default_focal_and_mirror_has_no_camera():
     s = 0.002  # 2 mm per px, camera straight above: tilt 0, focal not observable
     Hm = np.array([[0, s, -s * H / 2], [s, 0, -s * W / 2], [0, 0, 1.0]])
-    cam = stage.camera_from_homography(Hm, (W, H), WHITE_TOP)
+    cam = camera.camera_from_homography(Hm, (W, H), WHITE_TOP)
     assert cam is not None and cam.focal_source == "default" and cam.tilt_deg < 1.0
     assert cam.center[2] > WHITE_TOP
     mirrored = Hm @ np.diag([-1.0, 1.0, 1.0])  # u flipped: no real camera sees the piano so
-    assert stage.camera_from_homography(mirrored, (W, H), WHITE_TOP) is None
+    assert camera.camera_from_homography(mirrored, (W, H), WHITE_TOP) is None
 
 
 # -- keyboard calibration ----------------------------------------------------------------------
 def test_plane_fit_recovers_key_tops_and_fingertip_heights():
     kb = _keyboard()
     rel, tip_uv, tip_z = _scene(noise=0.002)
-    key_top = stage.keyboard_label_map(kb, (W, H))
+    key_top = depth_fit.keyboard_label_map(kb, (W, H))
     occl = np.zeros((H, W), bool)
     for u, v in tip_uv:  # the fingers cover the keys under them
         occl[int(v) - 5:int(v) + 6, int(u) - 5:int(u) + 6] = True
-    fit = stage.fit_keyboard_plane(rel, key_top, occl, disparity=True)
+    fit = depth_fit.fit_keyboard_plane(rel, key_top, occl, disparity=True)
     assert fit is not None and fit.residual_m < 0.003
     # recovered key-top heights, per key kind, over all visible keyboard pixels
     vv, uu = np.nonzero(np.isfinite(key_top) & ~occl)
@@ -154,19 +155,19 @@ def test_plane_fit_recovers_key_tops_and_fingertip_heights():
         sel = truth == np.float32(level)
         assert np.median(z_hat[sel]) == pytest.approx(level, abs=1e-3)
     # fingertip surfaces, from single noisy pixels, up to 6 cm above the floor
-    z_tip = fit.height(stage.sample_map(rel, tip_uv), tip_uv)
+    z_tip = fit.height(depth_fit.sample_map(rel, tip_uv), tip_uv)
     np.testing.assert_allclose(z_tip, tip_z, atol=0.005)
 
 
 def test_plane_fit_refuses_without_black_keys_or_with_wrong_sign():
     kb = _keyboard()
     rel, _, _ = _scene(noise=0.002)
-    key_top = stage.keyboard_label_map(kb, (W, H))
+    key_top = depth_fit.keyboard_label_map(kb, (W, H))
     only_white = np.where(key_top == np.float32(0.035), np.nan, key_top)
-    assert stage.fit_keyboard_plane(rel, only_white) is None
+    assert depth_fit.fit_keyboard_plane(rel, only_white) is None
     # a depth (not disparity) map would have the opposite sign; told the wrong kind, refuse
-    assert stage.fit_keyboard_plane(rel, key_top, disparity=False) is None
-    assert stage.fit_keyboard_plane(-rel, key_top, disparity=False) is not None
+    assert depth_fit.fit_keyboard_plane(rel, key_top, disparity=False) is None
+    assert depth_fit.fit_keyboard_plane(-rel, key_top, disparity=False) is not None
 
 
 # -- synthetic hands ----------------------------------------------------------------------------
@@ -176,7 +177,7 @@ def _hand_3d(y0: float, side: str, tip_z: np.ndarray, lift: float = 0.0) -> np.n
     ``tip_z``: (5,) centre-line heights of the thumb..little tips.
     """
     s = 1.0 if side == "right" else -1.0  # the right hand's little finger is toward +y
-    zk = WHITE_TOP + stage.KNUCKLE_HEIGHT_M + lift
+    zk = WHITE_TOP + lifting.KNUCKLE_HEIGHT_M + lift
     P = np.zeros((21, 3))
     P[0] = [0.16, y0, zk]
     thumb_y = y0 - s * 0.035
@@ -197,7 +198,7 @@ def _hands_columns(n: int, present_right: np.ndarray | None = None,
     """hands.parquet columns for n frames; returns (columns, per-frame true pads (10, 3)).
 
     ``right_tips`` / ``left_tips``: (5,) or per-frame (n, 5) tip centre-line heights; ``lift``
-    raises the true knuckles above :data:`stage.KNUCKLE_HEIGHT_M` (negative: lower), which the
+    raises the true knuckles above :data:`lifting.KNUCKLE_HEIGHT_M` (negative: lower), which the
     MediaPipe-shape heights cannot see, so they come out biased by ``-lift``.
     """
     K, R, t = _camera()
@@ -230,7 +231,7 @@ def _hands_columns(n: int, present_right: np.ndarray | None = None,
             cols[f"{sd}.landmarks_px"].append(uv.astype(np.float32))
             cols[f"{sd}.world"].append((pc - pc.mean(0)).astype(np.float32))
             tips, dips = list(tables.FINGERTIP_LANDMARKS), [3, 7, 11, 15, 19]
-            pad = P[tips] + stage.PAD_FRACTION * (P[dips] - P[tips]) - [0, 0, HALF_T]
+            pad = P[tips] + lifting.PAD_FRACTION * (P[dips] - P[tips]) - [0, 0, HALF_T]
             first = 0 if sd == "right" else 5
             pads[first:first + 5] = pad if present else np.nan
         truth.append(pads)
@@ -240,21 +241,21 @@ def _hands_columns(n: int, present_right: np.ndarray | None = None,
 
 def test_lift_song_plane_backend_matches_synthetic_hands():
     cols, truth = _hands_columns(6)
-    pts, valid, fig = stage.lift_song(cols, _keyboard(), (W, H))
+    pts, valid, fig = lifting.lift_song(cols, _keyboard(), (W, H))
     assert valid.all()
     err = np.abs(pts - np.stack(truth))
     assert err[..., :2].max() < 0.006  # x, y within 6 mm (pad pixel + parallax)
     assert err[..., 2].max() < 0.01  # z within 1 cm from MediaPipe's hand shape
     assert fig["camera"]["focal_source"] == "homography"
-    assert fig["height_above_keys_m"]["p5"] >= -stage.KEY_TRAVEL_M
+    assert fig["height_above_keys_m"]["p5"] >= -lifting.KEY_TRAVEL_M
 
 
 def test_plane_constraint_clamps_below_key_travel():
     # fingertips modelled 4 cm below the key tops: impossible, clamped to top - travel
     cols, _ = _hands_columns(2, right_tips=np.full(5, WHITE_TOP - 0.04))
-    pts, valid, _ = stage.lift_song(cols, _keyboard(), (W, H))
+    pts, valid, _ = lifting.lift_song(cols, _keyboard(), (W, H))
     assert valid[:, :5].all()
-    np.testing.assert_allclose(pts[:, :5, 2], WHITE_TOP - stage.KEY_TRAVEL_M, atol=1e-6)
+    np.testing.assert_allclose(pts[:, :5, 2], WHITE_TOP - lifting.KEY_TRAVEL_M, atol=1e-6)
 
 
 def _pressing_tips(n: int, phase: float) -> np.ndarray:
@@ -271,8 +272,8 @@ def test_height_calibration_removes_a_known_bias():
     cols, truth = _hands_columns(n, right_tips=_pressing_tips(n, 0.0),
                                  left_tips=_pressing_tips(n, 7.0), lift=-bias)
     truth = np.stack(truth)
-    raw, valid_r, _ = stage.lift_song(cols, _keyboard(), (W, H), calibrate=False)
-    pts, valid, fig = stage.lift_song(cols, _keyboard(), (W, H))
+    raw, valid_r, _ = lifting.lift_song(cols, _keyboard(), (W, H), calibrate=False)
+    pts, valid, fig = lifting.lift_song(cols, _keyboard(), (W, H))
     assert valid.all() and valid_r.all()
     assert np.median(raw[..., 2] - truth[..., 2]) == pytest.approx(bias, abs=0.004)
     err = pts[..., 2] - truth[..., 2]
@@ -296,7 +297,7 @@ def test_height_shifts_fall_back_to_the_hand():
     ok[5:, 4] = False  # the right little finger is seen over the keys only 5 times: hand shift
     ok[:, 5:] = False  # the left hand is never over the keys: no shift
     xy[:, 3] = [0.5, 0.0]  # the right ring finger is off the keyboard (x past the key fronts)
-    shift, source, fig = stage.height_shifts(z, xy, ok)
+    shift, source, fig = lifting.height_shifts(z, xy, ok)
     assert source[:5] == ["finger", "finger", "finger", "hand", "hand"]
     assert source[5:] == ["none"] * 5 and (shift[5:] == 0).all()
     assert shift[1] == pytest.approx(-0.03, abs=0.003)
@@ -308,7 +309,7 @@ def test_height_shifts_fall_back_to_the_hand():
     k = int(piano.black_key_indices()[20])
     xy_b = np.broadcast_to(geo.center[k, :2], (n, 10, 2))
     zb = np.full((n, 10), 0.035 + 0.02)
-    sb, _, _ = stage.height_shifts(zb, xy_b, np.ones((n, 10), bool))
+    sb, _, _ = lifting.height_shifts(zb, xy_b, np.ones((n, 10), bool))
     np.testing.assert_allclose(sb, -0.02, atol=1e-9)
 
 
@@ -317,15 +318,15 @@ def test_depth_fusion_interpolates_the_correction_within_presence_runs():
     pres = np.ones(n, bool)
     pres[7] = False
     cols, _ = _hands_columns(n, present_right=pres)
-    plane, valid_p, _ = stage.lift_song(cols, _keyboard(), (W, H))
+    plane, valid_p, _ = lifting.lift_song(cols, _keyboard(), (W, H))
     # depth says every fingertip is 1 cm higher than MediaPipe at net frames 0 and 5
     fits = {r: {"heights": plane[r, :, 2].astype(float) + 0.01, "residual_m": 0.0}
             for r in (0, 5)}
-    fused, valid, fig = stage.lift_song(cols, _keyboard(), (W, H), depth_fits=fits, stride=5)
+    fused, valid, fig = lifting.lift_song(cols, _keyboard(), (W, H), depth_fits=fits, stride=5)
     assert fig["depth_fused_frames"] == 2
     dz = fused[..., 2] - plane[..., 2]
-    w_d = 1 / stage._SIGMA_DEPTH_FLOOR_M ** 2
-    w_m = 1 / stage._SIGMA_MEDIAPIPE_M ** 2
+    w_d = 1 / lifting._SIGMA_DEPTH_FLOOR_M ** 2
+    w_m = 1 / lifting._SIGMA_MEDIAPIPE_M ** 2
     expect = 0.01 * w_d / (w_d + w_m)
     np.testing.assert_allclose(dz[:7, :5], expect, atol=1e-4)  # interpolated 1-4, held at 6
     # frames 8-10 come after the right hand's gap at 7, with no net frame in their run: no
