@@ -37,7 +37,8 @@ class MidiSong:
             onset then pitch.
         sustain: (m, 2) float64 intervals [start_s, end_s) during which the sustain pedal is down.
         tempo_bpm: (times_s, bpm) arrays of tempo changes (informational).
-        transpose: semitones added to every pitch of the file (manifest ``transpose`` octaves).
+        transpose_semitones: semitones added to every pitch of the file (12 x the manifest's
+            ``transpose``, which counts octaves).
         octave_fixed: number of notes moved by whole octaves into A0..C8 by the automatic fix.
         source: the file the song came from ("" if built in memory).
         sustain_events: (k, 2) raw CC64 events [time_s, down 0/1] in the file's order (instrument
@@ -49,7 +50,7 @@ class MidiSong:
     sustain: np.ndarray
     tempo_bpm: tuple[np.ndarray, np.ndarray] = field(
         default_factory=lambda: (np.zeros(1), np.full(1, 120.0)))
-    transpose: int = 0
+    transpose_semitones: int = 0
     octave_fixed: int = 0
     source: str = ""
     sustain_events: np.ndarray | None = None
@@ -211,7 +212,7 @@ def load_midi(path: Path | str, transpose: int = 0, fix_octaves: bool = False) -
     ).reshape(-1, 2)
     return MidiSong(
         notes=_sorted(notes), sustain=sustain_intervals(pm, end), tempo_bpm=(times, bpm),
-        transpose=shift, octave_fixed=fixed, source=str(path), sustain_events=events,
+        transpose_semitones=shift, octave_fixed=fixed, source=str(path), sustain_events=events,
     )
 
 

@@ -86,7 +86,7 @@ def test_visual_method_recovers_shift(nocturne):
 
 
 def test_tempo_drift_fit(nocturne):
-    from pandora_data.stages.align import fit_drift
+    from pandora_data.music.alignment import fit_drift
 
     drift, off = 0.003, 1.0  # the video plays 0.3 % slower than the MIDI
     audio = onsets.synthesize(nocturne.warped(1 + drift, off))

@@ -72,7 +72,7 @@ def test_bad_midi_one_line_error(tmp_path, case):
 def test_transpose_and_octave_fix(tmp_path):
     p = _write(tmp_path / "t.mid", [(60, 0.0, 1.0), (12, 1.0, 2.0), (20, 2.0, 3.0)])
     up = load_midi(p, transpose=1)
-    assert sorted(up.pitch.tolist()) == [24, 32, 72] and up.transpose == 12
+    assert sorted(up.pitch.tolist()) == [24, 32, 72] and up.transpose_semitones == 12
     fixed = load_midi(p, fix_octaves=True)
     assert sorted(fixed.pitch.tolist()) == [24, 32, 60] and fixed.octave_fixed == 2
     with pytest.raises(PandoraError, match="outside"):
