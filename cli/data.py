@@ -28,33 +28,43 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="Rerun even if inputs ar
 JobsOpt = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Songs in parallel.")]
 ExecOpt = Annotated[str, typer.Option("--executor", help="local | ray")]
 RayOpt = Annotated[str | None, typer.Option("--ray-address", help="Existing Ray cluster.")]
-HeightOpt = Annotated[int, typer.Option("--max-height", help="fetch: video height cap (px).")]
+HeightOpt = Annotated[int | None, typer.Option("--max-height",
+                                               help="fetch: video height cap (px); = fetch.max_height.")]
 ModelOpt = Annotated[Path | None, typer.Option("--model", help="track: HandLandmarker .task.")]
 NoSmoothOpt = Annotated[bool, typer.Option("--no-smooth", help="track: no One-Euro smoothing.")]
-BackendOpt = Annotated[str, typer.Option("--depth-backend", help="depth: auto|plane|depth-anything")]
+SetOpt = Annotated[list[str] | None, typer.Option(
+    "--set", metavar="STAGE.FIELD=VALUE",
+    help="Set a stage option for this run, e.g. --set align.drift=true (repeatable; overrides the "
+         "manifest's [songs.options] and the named flags).")]
+BackendOpt = Annotated[str | None, typer.Option("--depth-backend",
+                                                help="depth: auto|plane|depth-anything")]
 WeightsOpt = Annotated[Path | None, typer.Option("--depth-weights", help="DepthAnything dir.")]
-StrideOpt = Annotated[int, typer.Option("--depth-stride", min=1, help="depth: net every N frames.")]
-TrackJobsOpt = Annotated[int, typer.Option("--track-jobs", min=1, help="track: processes per video.")]
+StrideOpt = Annotated[int | None, typer.Option("--depth-stride", min=1,
+                                              help="depth: net every N frames.")]
+TrackJobsOpt = Annotated[int | None, typer.Option("--track-jobs", min=1,
+                                                 help="track: processes per video.")]
 
 _DEFAULT_WORKDIR = Path("work")
 
 
-def _options(max_height: int, model: Path | None, no_smooth: bool, depth_backend: str,
-             depth_weights: Path | None, depth_stride: int, ray_address: str | None,
-             track_jobs: int = 1) -> dict:
-    opts: dict = {
-        "fetch.max_height": max_height,
-        "track.smooth": not no_smooth,
-        "track.jobs": track_jobs,
-        "depth.backend": depth_backend,
-        "depth.stride": depth_stride,
-    }
-    if model is not None:
-        opts["track.model"] = str(model)
-    if depth_weights is not None:
-        opts["depth.weights"] = str(depth_weights)
+def _options(max_height: int | None, model: Path | None, no_smooth: bool,
+             depth_backend: str | None, depth_weights: Path | None, depth_stride: int | None,
+             ray_address: str | None, track_jobs: int | None = None,
+             assignments: list[str] | None = None) -> dict:
+    """The run's options: the named flags that were given, then ``--set stage.field=value``
+    (later wins), validated against the stage configs before any work starts."""
+    from pandora_data.config import check_options, parse_assignments
+
+    named = {"fetch.max_height": max_height, "track.model": model,
+             "track.smooth": False if no_smooth else None, "track.jobs": track_jobs,
+             "depth.backend": depth_backend, "depth.weights": depth_weights,
+             "depth.stride": depth_stride}
+    opts: dict = {k: str(v) if isinstance(v, Path) else v for k, v in named.items()
+                  if v is not None}
     if ray_address:
         opts["ray.address"] = ray_address
+    opts.update(parse_assignments(assignments or []))
+    check_options(opts, "command line")
     return opts
 
 
@@ -108,20 +118,21 @@ def _stage_command(stage: str) -> None:
         jobs: JobsOpt = 1,
         executor: ExecOpt = "local",
         ray_address: RayOpt = None,
-        max_height: HeightOpt = 720,
+        max_height: HeightOpt = None,
         model: ModelOpt = None,
         no_smooth: NoSmoothOpt = False,
-        depth_backend: BackendOpt = "auto",
+        depth_backend: BackendOpt = None,
         depth_weights: WeightsOpt = None,
-        depth_stride: StrideOpt = 5,
-        track_jobs: TrackJobsOpt = 1,
+        depth_stride: StrideOpt = None,
+        track_jobs: TrackJobsOpt = None,
+        set_: SetOpt = None,
         upstream: Annotated[bool, typer.Option(
             "--with-upstream/--only", help="Also run (or skip-check) the earlier stages.")] = True,
     ) -> None:
         with fail_on_user_error():
             stages = stages_through(stage) if upstream else [stage]
             opts = _options(max_height, model, no_smooth, depth_backend, depth_weights,
-                            depth_stride, ray_address, track_jobs)
+                            depth_stride, ray_address, track_jobs, set_)
             _run(stages, target, workdir, midi, song, force, jobs, executor, opts)
 
     cmd.__doc__ = f"Run the {stage} stage (and, unless --only, the stages before it) per song."
@@ -143,13 +154,14 @@ def build(
     jobs: JobsOpt = 1,
     executor: ExecOpt = "local",
     ray_address: RayOpt = None,
-    max_height: HeightOpt = 720,
+    max_height: HeightOpt = None,
     model: ModelOpt = None,
     no_smooth: NoSmoothOpt = False,
-    depth_backend: BackendOpt = "auto",
+    depth_backend: BackendOpt = None,
     depth_weights: WeightsOpt = None,
-    depth_stride: StrideOpt = 5,
-    track_jobs: TrackJobsOpt = 1,
+    depth_stride: StrideOpt = None,
+    track_jobs: TrackJobsOpt = None,
+    set_: SetOpt = None,
 ) -> None:
     """Run every stage for every song, then write LeRobot-v3 episode shards."""
     with fail_on_user_error():
@@ -157,7 +169,7 @@ def build(
         from pandora_data.runner import STAGE_ORDER
 
         opts = _options(max_height, model, no_smooth, depth_backend, depth_weights, depth_stride,
-                        ray_address, track_jobs)
+                        ray_address, track_jobs, set_)
         selected, results = _run(list(STAGE_ORDER), target, workdir, midi, song, force, jobs,
                                  executor, opts)
         summary = shards.build_from_workdir(selected, workdir, out)

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from pandora_data import tables
+from pandora_data.config import stage_config
 from pandora_data.errors import StageError
 from pandora_data.manifest import KeyboardOverride
 from pandora_data.runner import ProgressFn, StageContext, StageSpec
@@ -43,11 +44,25 @@ _OVERRIDE_HINT = ("add a [songs.keyboard] table to the manifest: corners = four 
                   "lowest_pitch = MIDI pitch of the leftmost visible white key")
 
 
+@stage_config("calibrate")
+class CalibrateConfig:
+    """Options of the calibrate stage (``calibrate.<field>``)."""
+
+    samples: int = DEFAULT_SAMPLES
+    """Frames sampled across the video for the temporal median."""
+    min_confidence: float = kb.DEFAULT_MIN_CONFIDENCE
+    """A detection below this confidence (0..1) is refused (use a manifest [songs.keyboard])."""
+
+    def validate(self) -> None:
+        if self.samples < 1:
+            raise ValueError(f"calibrate.samples must be >= 1, got {self.samples}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"calibrate.min_confidence must be in 0..1, got "
+                             f"{self.min_confidence}")
+
+
 def _samples(ctx: StageContext) -> int:
-    n = int(ctx.opt("calibrate.samples", DEFAULT_SAMPLES))
-    if n < 1:
-        raise StageError(f"calibrate.samples must be >= 1, got {n}")
-    return n
+    return ctx.config(CalibrateConfig).samples
 
 
 def _inputs(ctx: StageContext) -> dict[str, Path | None]:
@@ -61,7 +76,7 @@ def _params(ctx: StageContext) -> dict[str, Any]:
     ov = ctx.song.keyboard
     return {
         "samples": _samples(ctx),
-        "min_confidence": float(ctx.opt("calibrate.min_confidence", kb.DEFAULT_MIN_CONFIDENCE)),
+        "min_confidence": ctx.config(CalibrateConfig).min_confidence,
         "override": None if ov is None else {"corners": [list(c) for c in ov.corners],
                                              "lowest_pitch": ov.lowest_pitch},
         "detector_version": _DETECTOR_VERSION,

@@ -32,6 +32,7 @@ from typing import Any
 import av
 import numpy as np
 
+from pandora_data.config import stage_config
 from pandora_data.errors import PandoraError, StageError
 from pandora_data.manifest import ROBOPIANIST_SCHEME, is_url
 from pandora_data.runner import StageContext, StageSpec
@@ -318,12 +319,28 @@ def extract_audio(video: Path, dest: Path, rate: int = AUDIO_RATE_HZ) -> dict[st
 
 # -- the stage ----------------------------------------------------------------------------------
 
+@stage_config("fetch")
+class FetchConfig:
+    """Options of the fetch stage (``fetch.<field>``)."""
+
+    max_height: int = DEFAULT_MAX_HEIGHT
+    """Video height cap of a download (px); a local copy keeps its size."""
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    """Network timeout of one HTTP / yt-dlp attempt (s)."""
+    retries: int = DEFAULT_RETRIES
+    """Attempts after the first for a failed download."""
+
+    def validate(self) -> None:
+        if self.max_height <= 0:
+            raise ValueError(f"fetch.max_height must be a positive number of pixels, got "
+                             f"{self.max_height}")
+        if self.timeout_s <= 0 or self.retries < 0:
+            raise ValueError("fetch.timeout_s must be > 0 (s) and fetch.retries >= 0")
+
+
 def _opts(ctx: StageContext) -> tuple[int, float, int]:
-    h = int(ctx.opt("fetch.max_height", DEFAULT_MAX_HEIGHT))
-    if h <= 0:
-        raise PandoraError(f"fetch.max_height must be a positive number of pixels, got {h}")
-    return h, float(ctx.opt("fetch.timeout_s", DEFAULT_TIMEOUT_S)), int(
-        ctx.opt("fetch.retries", DEFAULT_RETRIES))
+    cfg = ctx.config(FetchConfig)
+    return cfg.max_height, cfg.timeout_s, cfg.retries
 
 
 def _inputs(ctx: StageContext) -> dict[str, Path | None]:
