@@ -1,9 +1,12 @@
 """Depth stage speed: the stage's depth-net pass against the raw model rate on the same frames.
 
 Prints frames/s of (a) the raw ``DepthAnythingBackend.predict`` on decoded frames, (b) the stage's
-:func:`depth_heights` (decode + net + keyboard fit per frame), their ratio, and (c) the weight-free
-lifting (:func:`lift_song`) rate. Uses real weights from ``$PANDORA_DEPTH_WEIGHTS`` when set, else a
-tiny random Depth Anything (the ratio then mostly measures the stage's own overhead).
+:func:`pandora_data.vision.lifting.depth_heights` (decode + net + keyboard fit per frame), their
+ratio, and (c) the weight-free lifting (:func:`pandora_data.vision.lifting.lift_song`) rate. The
+keyboard and hands are the synthetic scene of ``tests/data/test_depth.py``; the frames are noise
+(the keyboard fit then fails on them, as it would on a wrong calibration, but it still runs).
+Uses real weights from ``$PANDORA_DEPTH_WEIGHTS`` when set, else a tiny random Depth Anything
+(the ratio then mostly measures the stage's own overhead).
 
     .venv/bin/python benchmarks/bench_depth.py [--frames 60] [--batch 4] [--device auto]
 """
@@ -17,7 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "data"))
+# The synthetic scene lives with the tests; the repository root makes ``tests`` importable from a
+# clean clone (``python benchmarks/bench_depth.py`` puts only benchmarks/ on the path).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _tiny_weights(d: Path) -> Path:
@@ -47,17 +52,17 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     a = ap.parse_args()
 
-    import test_depth as scene  # the synthetic scene of the tests: camera, keyboard, hands
-
-    from pandora_data.stages import depth as stage
     from pandora_data.vision import depth as backends
+    from pandora_data.vision import lifting
     from pandora_data.vision.frames import iter_frames
+    from tests.conftest import write_noise_video
+    from tests.data import test_depth as scene  # the tests' synthetic keyboard and hands
 
     tmp = Path(tempfile.mkdtemp())
     weights = os.environ.get(backends.WEIGHTS_ENV) or str(_tiny_weights(tmp / "tiny"))
     be = backends.resolve("depth-anything", weights, device=a.device, batch=a.batch).load()
     video = tmp / "clip.mp4"
-    scene._write_video(video, a.frames)
+    write_noise_video(video, a.frames, scene.W, scene.H)
     hands, _ = scene._hands_columns(a.frames)
     kb = scene._keyboard()
     size = (scene.W, scene.H)
@@ -68,12 +73,12 @@ def main() -> None:
     be.predict(frames)
     raw = len(frames) / (time.perf_counter() - t0)
     t0 = time.perf_counter()
-    fits, fig = stage.depth_heights(be, video, hands, kb, size, stride=1)
+    fits, fig = lifting.depth_heights(be, video, hands, kb, size, stride=1)
     staged = len(frames) / (time.perf_counter() - t0)
     t0 = time.perf_counter()
     reps = 20
     for _ in range(reps):
-        stage.lift_song(hands, kb, size, fits or None)
+        lifting.lift_song(hands, kb, size, fits or None)
     lift = reps * len(frames) / (time.perf_counter() - t0)
     print(f"weights: {'real ' + weights if os.environ.get(backends.WEIGHTS_ENV) else 'tiny random'}"
           f", device {be.device}, batch {a.batch}, {len(frames)} frames {size[0]}x{size[1]}")

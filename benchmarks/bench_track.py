@@ -26,8 +26,8 @@ _MS_PER_S = 1000.0
 
 def raw_rate(video: Path, model: Path) -> tuple[int, float, float]:
     """(frames, frames/s of decode+detect, frames/s of detect alone) of the bare library loop."""
-    from pandora_data.vision.landmarker import create_landmarker, to_mp_image
     from pandora_data.vision.frames import iter_frames
+    from pandora_data.vision.landmarker import create_landmarker, to_mp_image
 
     lm = create_landmarker(model)
     n = 0
