@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-NUM_KEYS = 88
+from pandora_data.schema import NUM_KEYS
+
 ONSET_TOLERANCE_STEPS = 1  # a key-down this many control steps from a goal onset still hits it
 
 

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-NUM_KEYS = 88
+from pandora_data.schema import NUM_KEYS
+
 LOWEST_PITCH = 21  # A0
 HIGHEST_PITCH = LOWEST_PITCH + NUM_KEYS - 1  # C8
 # Where along a key a fingertip presses it, as a share of the key's half length in front of its

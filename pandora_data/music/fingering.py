@@ -25,7 +25,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.music.midi import MidiSong
 from pandora_data.music.onsets import best_lag, lag_range
 from pandora_data.piano import LOWEST_PITCH, NUM_KEYS, geometry
-from pandora_data.schema import NUM_FINGERS
+from pandora_data.schema import FINGERS_PER_HAND, NUM_FINGERS
 
 CHORD_WINDOW_S = 0.03  # notes this close together count as one chord
 _SIGMA_XY_M = 0.01  # lateral distance scale of the finger cost
@@ -143,7 +143,7 @@ def _chords(onset: np.ndarray) -> list[np.ndarray]:
 def _order_penalty(fingers: tuple[int, ...], ys: np.ndarray) -> float:
     pen = 0.0
     for (f1, y1), (f2, y2) in itertools.combinations(zip(fingers, ys, strict=True), 2):
-        if f1 // 5 != f2 // 5 or f1 == f2:
+        if f1 // FINGERS_PER_HAND != f2 // FINGERS_PER_HAND or f1 == f2:
             continue
         # Right hand: finger number grows with y; left hand: falls with y.
         sign = 1.0 if f1 < 5 else -1.0

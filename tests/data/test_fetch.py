@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import scipy.io.wavfile
 
-from pandora_data import runner
+from pandora_data import runner, sources
 from pandora_data.errors import PandoraError, StageError
 from pandora_data.manifest import Song
 from pandora_data.runner import StageContext
@@ -262,5 +262,5 @@ def test_bad_sources(tmp_path: Path, served: tuple[str, Path]) -> None:
 
 
 def test_format_selector_needs_no_merge() -> None:
-    sel = fetch.format_selector(720)
+    sel = sources.format_selector(720)
     assert "+" not in sel and "height<=?720" in sel
