@@ -123,7 +123,7 @@ def config_class(stage: str) -> type:
 
 
 def known_stages() -> list[str]:
-    from pandora_data.runner import STAGE_ORDER
+    from pandora_data.stages import STAGE_ORDER
 
     for st in STAGE_ORDER:
         try:

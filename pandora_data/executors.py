@@ -6,9 +6,9 @@ skip-by-hash, reports); an executor decides *where*. Every executor gets the sam
 raises, and returns one :class:`SongResult` per song in manifest order, so skipping, atomic
 outputs and per-song failure isolation are identical everywhere.
 
-Implementations: :class:`LocalExecutor` (in this process, or ``jobs`` spawned worker
-processes) and :class:`RayExecutor` (one Ray task per song, :mod:`pandora_data.scale`).
-This module imports neither the runner nor Ray, so there is no import cycle.
+Implementations: :class:`LocalExecutor` here (in this process, or ``jobs`` spawned worker
+processes) and :class:`pandora_data.scale.RayExecutor` (one Ray task per song). Neither imports
+the runner (it hands them ``run_song``), so there is no import cycle.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from pandora_data.errors import PandoraError
 from pandora_data.manifest import Song
 
 _POLL_S = 0.2  # how often the parent refreshes progress from worker messages
@@ -95,27 +94,3 @@ class LocalExecutor:
                 prog.drain()
             mgr.shutdown()
             return [by_id[s.id] for s in songs]
-
-
-@dataclass(frozen=True)
-class RayExecutor:
-    """One Ray task per song (``ray.*`` options: see :mod:`pandora_data.scale`)."""
-
-    def run(self, songs: Sequence[Song], workdir: str, stages: list[str], options: dict,
-            force: bool, run_song: RunSongFn, show_progress: bool = True) -> list[SongResult]:
-        from pandora_data.scale import run_songs_ray
-
-        return run_songs_ray(songs, workdir, stages, options, force, run_song,
-                             show_progress=show_progress)
-
-
-EXECUTORS = ("local", "ray")
-
-
-def make_executor(name: str, jobs: int = 1) -> Executor:
-    """The executor called ``name`` ("local" or "ray"); ``jobs`` is the local worker count."""
-    if name == "local":
-        return LocalExecutor(jobs=jobs)
-    if name == "ray":
-        return RayExecutor()
-    raise PandoraError(f"unknown executor {name!r}; use {' or '.join(map(repr, EXECUTORS))}")

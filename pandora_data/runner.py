@@ -23,12 +23,13 @@ from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
+from pandora_data.config import build_config
 from pandora_data.errors import PandoraError
-from pandora_data.executors import SongResult, make_executor
+from pandora_data.executors import Executor, LocalExecutor, SongResult
 from pandora_data.manifest import Song
+from pandora_data.stages import STAGE_ORDER
 from pandora_data.workdir import SongDir, clean_temporaries, file_hash, text_hash, write_json
 
-STAGE_ORDER: tuple[str, ...] = ("fetch", "track", "calibrate", "depth", "align", "retarget")
 _VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopianist", "pretty_midi",
                      "librosa", "pyarrow", "av", "yt-dlp", "torch")
 REPORT_VERSION = 1
@@ -62,8 +63,6 @@ class StageContext:
     def config(self, cls: type[_C]) -> _C:
         """The stage config ``cls`` (:mod:`pandora_data.config`): its defaults, overridden by the
         song's ``[songs.options]`` in the manifest, overridden by this run's options."""
-        from pandora_data.config import build_config
-
         return build_config(cls, self.song.options, self.options,
                             where=[f"manifest {self.song.manifest}, song {self.song.id!r}",
                                    "command line"])
@@ -254,6 +253,15 @@ def run_songs(
         jobs: worker processes for the local executor (1 = in this process).
         executor: "local" or "ray" (Ray tasks per song; ``options['ray.address']`` to join a cluster).
     """
-    return make_executor(executor, jobs).run(songs, str(workdir), list(stages),
-                                             dict(options or {}), force, _run_song,
-                                             show_progress=show_progress)
+    return _executor(executor, jobs).run(songs, str(workdir), list(stages), dict(options or {}),
+                                         force, _run_song, show_progress=show_progress)
+
+
+def _executor(name: str, jobs: int) -> Executor:
+    if name == "local":
+        return LocalExecutor(jobs=jobs)
+    if name == "ray":
+        from pandora_data.scale import RayExecutor
+
+        return RayExecutor()
+    raise PandoraError(f"unknown executor {name!r}; use 'local' or 'ray'")

@@ -1,7 +1,7 @@
 """Ray executor for the stage runner: one Ray task per song, same code path as local runs.
 
-``runner.run_songs(..., executor="ray")`` hands its songs here (through
-:class:`pandora_data.executors.RayExecutor`). Each song becomes one Ray task that
+``runner.run_songs(..., executor="ray")`` hands its songs here, through :class:`RayExecutor` (the
+Ray implementation of :class:`pandora_data.executors.Executor`). Each song becomes one Ray task that
 runs ``run_song_fn`` (``runner._run_song``) for its stages in order, exactly as a local worker
 process would, so skip-by-hash, atomic outputs, reports and per-song failure isolation are the
 same. Results come back in manifest order.
@@ -28,12 +28,13 @@ import queue as queue_mod
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pandora_data
 from pandora_data.errors import PandoraError
-from pandora_data.executors import SongResult
+from pandora_data.executors import RunSongFn, SongResult
 from pandora_data.manifest import Song
 
 _INSTALL_HINT = "--executor ray needs Ray: pip install 'pandora[scale]'"
@@ -223,3 +224,13 @@ def run_songs_ray(
             prog.drain()
         ray.kill(remote_queue.actor)
         return [by_id[s.id] for s in songs]
+
+
+@dataclass(frozen=True)
+class RayExecutor:
+    """One Ray task per song (``ray.*`` options: see the module docstring)."""
+
+    def run(self, songs: Sequence[Song], workdir: str, stages: list[str], options: dict,
+            force: bool, run_song: RunSongFn, show_progress: bool = True) -> list[SongResult]:
+        return run_songs_ray(songs, workdir, stages, options, force, run_song,
+                             show_progress=show_progress)

@@ -35,6 +35,7 @@ from pandora_data.vision.landmarker import (
     detect_parallel,
     detect_segment,
 )
+from pandora_data.vision.tracks import TrackResult, label_tracks
 
 VERSION = 1  # bump when the stage's output changes for the same inputs and options
 
@@ -73,7 +74,7 @@ class TrackConfig:
 
 
 
-def hands_columns(raw: RawDetections, res: vhands.TrackResult) -> dict[str, np.ndarray]:
+def hands_columns(raw: RawDetections, res: TrackResult) -> dict[str, np.ndarray]:
     """The hands.parquet columns (see :mod:`pandora_data.tables`)."""
     cols: dict[str, np.ndarray] = {"frame_index": raw.frame_index, "timestamp": raw.timestamp}
     for s in HAND_SIDES:
@@ -139,7 +140,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         raise StageError(f"{video}: no hands found in any of {n} decoded frames; track needs a "
                          "video where the pianist's hands are visible")
     smoothing = _smoothing(cfg)
-    res = vhands.label_tracks(raw, cfg.max_gap_frames, smoothing, cfg.palm_facing_camera)
+    res = label_tracks(raw, cfg.max_gap_frames, smoothing, cfg.palm_facing_camera)
     span = float(raw.timestamp[-1] - raw.timestamp[0]) if n > 1 else 0.0
     fps_video = (n - 1) / span if span > 0 else info.fps
     meta = {"width": raw.width, "height": raw.height, "fps": fps_video, "model": model.report(),
@@ -176,5 +177,6 @@ STAGE = StageSpec(
     params=_params,
     applies=lambda song: not song.midi_only,
     version=VERSION,
-    code=("pandora_data.vision.landmarker", "pandora_data.vision.hands"),
+    code=("pandora_data.vision.landmarker", "pandora_data.vision.hands",
+          "pandora_data.vision.tracks"),
 )

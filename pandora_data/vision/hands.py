@@ -22,14 +22,10 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pandora_data.tables import HAND_SIDES, NUM_LANDMARKS
-
-if TYPE_CHECKING:
-    from pandora_data.vision.landmarker import RawDetections
 
 WRIST, INDEX_MCP, MIDDLE_MCP, PINKY_MCP = 0, 5, 9, 17
 
@@ -387,45 +383,3 @@ def smooth(side: SideArrays, t: np.ndarray, params: OneEuroParams) -> int:
             w_hat = a_x[:, None] * side.world[i] + (1 - a_x[:, None]) * w_hat
             side.px[i], side.z[i], side.world[i] = px_hat, z_hat, w_hat
     return len(runs)
-
-
-# -- from raw detections to the two sides' tracks ----------------------------------------------
-
-@dataclass
-class TrackResult:
-    sides: dict[str, SideArrays]
-    frames_with_hands: dict[str, int]
-    frames_with_hands_present: dict[str, int]
-    gaps: dict[str, dict[str, int]]
-    assignment: dict[str, int]
-
-
-def label_tracks(raw: RawDetections, max_gap: int, smoothing: OneEuroParams | None,
-                 palm_facing_camera: bool = False) -> TrackResult:
-    """Left/right labels by geometry + motion, gap filling and optional smoothing."""
-    n = len(raw.frame_index)
-    assignment = assign_sides(raw.per_frame(), raw.frame_index, palm_facing_camera)
-    sides = {s: SideArrays.empty(n) for s in HAND_SIDES}
-    detected = np.zeros(n, np.int64)
-    for i, out in enumerate(assignment.sides):
-        for s, d in out.items():
-            if d is not None:
-                sides[s].set(i, d)
-                detected[i] += 1
-    gaps: dict[str, dict[str, int]] = {}
-    for s, arr in sides.items():
-        missing_runs = true_runs(~arr.present)
-        g, f = fill_gaps(arr, max_gap)
-        gaps[s] = {"gaps": len(missing_runs), "gaps_filled": g, "frames_filled": f,
-                   "frames_missing": int((~arr.present).sum())}
-        if smoothing is not None:
-            smooth(arr, raw.timestamp, smoothing)
-    present = sum(arr.present.astype(np.int64) for arr in sides.values())
-    return TrackResult(
-        sides=sides,
-        frames_with_hands={str(k): int((detected == k).sum()) for k in range(len(HAND_SIDES) + 1)},
-        frames_with_hands_present={str(k): int((present == k).sum()) for k in range(len(HAND_SIDES) + 1)},
-        gaps=gaps, assignment={"tracklets": assignment.tracklets,
-                               "duplicates_dropped": assignment.duplicates,
-                               "against_own_chirality": assignment.against_chirality,
-                               "side_conflicts_dropped": assignment.conflicts})

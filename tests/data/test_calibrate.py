@@ -18,6 +18,7 @@ from pandora_data.manifest import KeyboardOverride, Song
 from pandora_data.runner import StageContext, run_stage
 from pandora_data.stages import calibrate
 from pandora_data.vision import keyboard as kb
+from pandora_data.vision import keyboard_video
 from pandora_data.workdir import SongDir
 from tests.data.keyboard_views import DOCUMENTED_KEYS, view
 
@@ -157,7 +158,7 @@ def test_stage_masks_tracked_hands(tmp_path):
     kept = json.loads(wd.keyboard.read_text())["frame_index"]
     assert kept % 5 == 0  # the overlay frame is one where the hand is away
     # without the masks the hand stays in the median over the keys
-    samples = calibrate.sample_frames(wd.video(), 15)
+    samples = keyboard_video.sample_frames(wd.video(), 15)
     plain = kb.background([kb.to_gray(f) for _, f in samples])
     assert plain[centre[1], centre[0]] < 200
 
@@ -216,7 +217,7 @@ def _real(name: str) -> Path:
 
 def _check_keys_against_image(video: Path, cal: kb.KeyboardCalibration) -> None:
     """Every black key's middle is dark and every white key's front is bright in the median."""
-    frames = calibrate.sample_frames(video, 16)
+    frames = keyboard_video.sample_frames(video, 16)
     bg = kb.background([kb.to_gray(f) for _, f in frames])
     m = kb._model()
     for k in cal.keys:
@@ -262,7 +263,7 @@ def test_real_overhead_clips(tmp_path, name, lowest):
 def test_real_scarlatti_clip():
     # Stage piano, pianist at the bottom, no MIDI: all 88 keys are in view, so no octave choice.
     video = _real("overhead_scarlatti.mp4")
-    cal, _, overlay, extra = calibrate.calibrate_video(video, None, None, samples=16)
+    cal, _, overlay, extra = keyboard_video.calibrate_video(video, None, None, samples=16)
     assert cal.pitch_range == (piano.LOWEST_PITCH, piano.HIGHEST_PITCH)
     assert cal.player_side == "bottom"
     assert len(cal.details["octave_candidates"]) == 1
@@ -275,7 +276,7 @@ def test_real_clip_cropped_to_part_of_the_keyboard(u0, u1):
     # Only part of the keyboard in view: the pitch classes come from the 2-3 grouping, and the
     # octave is a choice the report flags (this clip's MIDI sits partly an octave low).
     video = _real("overhead_flipped_t13.wmv")
-    frames = calibrate.sample_frames(video, 12)
+    frames = keyboard_video.sample_frames(video, 12)
     bg = kb.background([kb.to_gray(f) for _, f in frames])
     full = kb.detect(bg)
     pitches = calibrate._midi_pitches(video.with_suffix(".mid"))

@@ -16,7 +16,7 @@ from pandora_data.manifest import Song
 from pandora_data.runner import StageContext
 from pandora_data.stages import track
 from pandora_data.tables import HAND_SIDES, read_table
-from pandora_data.vision import hands, landmarker, models
+from pandora_data.vision import hands, landmarker, models, tracks
 from pandora_data.workdir import SongDir
 
 FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures"
@@ -255,7 +255,7 @@ def test_piano_clip_two_hands_and_sides(name: str, right_is_left_in_image: bool,
                                         model_path: Path) -> None:
     n, start = 90, 30  # t13's hands come into view during its first 26 frames
     raw = landmarker.detect_segment(_fixture(name), model_path, start=start, stop=start + n)
-    res = hands.label_tracks(raw, track.TrackConfig.max_gap_frames, hands.OneEuroParams())
+    res = tracks.label_tracks(raw, track.TrackConfig.max_gap_frames, hands.OneEuroParams())
     assert len(raw.frame_index) == n
     assert res.frames_with_hands["2"] / n >= 0.95, res.frames_with_hands
     both = res.sides["left"].present & res.sides["right"].present
