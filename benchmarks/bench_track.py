@@ -73,7 +73,9 @@ def stage_rate(video: Path, model: Path, jobs: int) -> tuple[int, float, dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--video", type=Path, default=_DEFAULT_VIDEO)
+    ap.add_argument("--video", type=Path, default=None,
+                    help=f"a piano video with hands (default: {_DEFAULT_VIDEO.name} of the shared "
+                         "fixtures)")
     ap.add_argument("--model", type=Path, default=None, help="a .task (default: provisioned)")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeat", type=int, default=2, help="best of N interleaved runs")
@@ -81,6 +83,14 @@ def main() -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from pandora_data.vision import models
 
+    if args.video is None:
+        if not _DEFAULT_VIDEO.exists():
+            # A clean clone has no fixtures (tests that need them skip too); the stage needs a
+            # video with hands, which cannot be synthesised, so the benchmark says so and passes.
+            print(f"skipped: {_DEFAULT_VIDEO.resolve()} not found (the shared fixtures); "
+                  "pass --video PATH")
+            return
+        args.video = _DEFAULT_VIDEO
     if not args.video.exists():
         raise SystemExit(f"{args.video}: not found; pass --video PATH")
     model = models.provision(task=args.model, log=lambda m: None).path

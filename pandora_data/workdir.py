@@ -6,7 +6,7 @@ Layout of ``W/<song_id>/`` (every path a stage reads or writes comes from :class
     source/video.info.json    fetch: yt-dlp info JSON (or a small stand-in for local/HTTP files)
     source/song.mid           fetch: the MIDI file
     source/audio.wav          fetch: the video's audio track, mono float32 WAV (PyAV)
-    hands.parquet             track: per decoded frame, two hands x 21 landmarks (see stages/track.py)
+    hands.parquet             track: per decoded frame, two hands x 21 landmarks (see tables.py)
     keyboard.json             calibrate: homography pixels -> piano frame, per-key polygons
     keyboard_overlay.png      calibrate: detected keys drawn on a frame
     fingertips.parquet        depth: per frame, 10 fingertips (RoboPianist numbering) in the piano frame (m)

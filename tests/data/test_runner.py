@@ -22,14 +22,14 @@ def _src(ctx: StageContext) -> Path:
 
 def _run(ctx: StageContext) -> dict:
     CALLS.append(ctx.song.id)
-    if ctx.opt("fail_song") == ctx.song.id:
+    if ctx.options.get("fail_song") == ctx.song.id:
         raise StageError(f"song {ctx.song.id}: no hands found in the video")
-    if ctx.opt("crash") == ctx.song.id:
+    if ctx.options.get("crash") == ctx.song.id:
         raise ZeroDivisionError("boom")
     out = ctx.wd.root / "out.txt"
     with atomic_path(out) as tmp:
         tmp.write_text(_src(ctx).read_text().upper())
-        if ctx.opt("interrupt"):
+        if ctx.options.get("interrupt"):
             raise KeyboardInterrupt
     return {"chars": len(out.read_text())}
 

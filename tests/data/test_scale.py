@@ -52,7 +52,7 @@ def _second_run(ctx: StageContext) -> dict:
 TEST_STAGES = {
     "fetch": StageSpec("fetch", _first_run, inputs=lambda ctx: {},
                        outputs=lambda ctx: [_marker(ctx)],
-                       params=lambda ctx: {"k": ctx.opt("test.k", 1)}),
+                       params=lambda ctx: {"k": ctx.options.get("test.k", 1)}),
     "track": StageSpec("track", _second_run, inputs=lambda ctx: {"marker": _marker(ctx)},
                        outputs=lambda ctx: [_shout(ctx)]),
 }
