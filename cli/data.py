@@ -35,7 +35,7 @@ NoSmoothOpt = Annotated[bool, typer.Option("--no-smooth", help="track: no One-Eu
 SetOpt = Annotated[list[str] | None, typer.Option(
     "--set", metavar="STAGE.FIELD=VALUE",
     help="Set a stage option for this run, e.g. --set align.drift=true (repeatable; overrides the "
-         "manifest's [songs.options] and the named flags).")]
+         "manifest's songs.options tables and the named flags).")]
 BackendOpt = Annotated[str | None, typer.Option("--depth-backend",
                                                 help="depth: auto|plane|depth-anything")]
 WeightsOpt = Annotated[Path | None, typer.Option("--depth-weights", help="DepthAnything dir.")]
