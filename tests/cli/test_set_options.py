@@ -32,7 +32,7 @@ def test_bad_assignments_fail_before_any_work(tmp_path: Path) -> None:
                          (["--set", "align.nosuch=1"], "unknown option 'align.nosuch'"),
                          (["--set", "align.drift=maybe"], "true or false"),
                          (["--set", "nostage.x=1"], "unknown option prefix 'nostage'"),
-                         (["--max-height", "0"], "fetch.max_height must be a positive")):
+                         (["--max-height", "0"], "--max-height 0 (fetch.max_height): give a positive")):
         line = _one_line_error(RUNNER.invoke(app, ["align", str(m), "-w", str(w), *args]))
         assert needle in line, line
     assert not w.exists()
