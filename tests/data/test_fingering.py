@@ -94,3 +94,24 @@ def test_sample_interpolates_and_respects_gaps():
     assert ok[3].all()  # exact sample
     assert ok[1, 0] and pos[1, 0, 0] == pytest.approx(0.15)
     assert not ok[0, 3] and not ok[1, 3]  # finger 3 lost at 0.1 s: its 0.2 s gap is too long
+
+
+@pytest.mark.parametrize(("hand", "low", "high"), [(0, 60, 64), (1, 48, 52)])
+def test_ambiguous_chord_keeps_finger_order_along_the_keyboard(hand, low, high):
+    """Two fingers of one hand sit together between the two keys of a chord: distance cannot
+    tell which plays which, only the hand's finger order can. Right hand: the thumb (0) takes
+    the lower key; left hand: the thumb (5) takes the higher key."""
+    g = geometry()
+    song = from_arrays([low, high], [0.0, 0.0], [0.5, 0.5])
+    thumb, index = 5 * hand, 5 * hand + 1
+    between = 0.5 * (g.press_point(low - 21) + g.press_point(high - 21))  # over the middle key
+    tips = np.tile(between + [0.0, 0.0, 0.05], (2, 10, 1))  # the other fingers: invalid below
+    tips[:, [thumb, index]] = between
+    valid = np.zeros((2, 10), dtype=bool)
+    valid[:, [thumb, index]] = True
+    res = fingering.assign(song, tips, valid)
+    by_pitch = dict(zip(song.pitch.tolist(), res.finger.tolist(), strict=True))
+    if hand == 0:
+        assert by_pitch == {low: thumb, high: index}
+    else:
+        assert by_pitch == {low: index, high: thumb}
