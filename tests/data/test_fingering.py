@@ -115,3 +115,21 @@ def test_ambiguous_chord_keeps_finger_order_along_the_keyboard(hand, low, high):
         assert by_pitch == {low: thumb, high: index}
     else:
         assert by_pitch == {low: index, high: thumb}
+
+
+def test_a_finger_holding_a_key_does_not_strike_another():
+    """C4 is held by the right index while E4 starts; at E4's onset the tracker puts the index
+    (wrongly) 1 mm nearer E4 than the middle finger. The index still holds C4, so E4 goes to the
+    middle finger."""
+    g = geometry()
+    song = from_arrays([60, 64], [0.0, 0.5], [1.0, 1.0])
+    index, middle = 1, 2
+    tips = np.zeros((2, 10, 3))
+    valid = np.zeros((2, 10), dtype=bool)
+    valid[:, [index, middle]] = True
+    tips[0, index] = g.press_point(60 - 21)
+    tips[0, middle] = g.press_point(64 - 21) + [0.0, 0.0, 0.03]  # raised over E4
+    tips[1, index] = g.press_point(64 - 21) + [0.0, 0.0, 0.001]
+    tips[1, middle] = g.press_point(64 - 21) + [0.0, 0.0, 0.002]
+    res = fingering.assign(song, tips, valid)
+    assert res.finger.tolist() == [index, middle]
