@@ -133,3 +133,50 @@ def test_a_finger_holding_a_key_does_not_strike_another():
     tips[1, middle] = g.press_point(64 - 21) + [0.0, 0.0, 0.002]
     res = fingering.assign(song, tips, valid)
     assert res.finger.tolist() == [index, middle]
+
+
+_GRID_S = 0.01  # fingertip samples for the visual-offset tests, on the method's own grid
+_LIFT_S = 0.12  # the finger lifts off its key this long before each onset
+_LIFT_M = 0.02  # ... this high
+
+
+def _one_key_song_and_tips(offset_s: float, t0: float, z_bias: float = 0.0):
+    """One key struck at irregular times and held until just before its next strike, and a right
+    index that rests on it except for a short lift before each strike (video clock from ``t0``)."""
+    g = geometry()
+    rng = np.random.default_rng(3)
+    onsets = np.cumsum(rng.uniform(0.5, 1.1, 20))
+    offsets = np.append(onsets[1:] - _LIFT_S, onsets[-1] + 0.5)
+    song = from_arrays(np.full(len(onsets), 60), onsets, offsets)
+    t = t0 + np.arange(int((onsets[-1] + offset_s + 1.0 - t0) / _GRID_S)) * _GRID_S
+    tips = np.zeros((len(t), 10, 3))
+    tips[:, 1] = g.press_point(60 - 21) + [0.0, 0.0, z_bias]
+    for on in onsets + offset_s:
+        tips[(t >= on - _LIFT_S) & (t < on), 1, 2] += _LIFT_M
+    valid = np.zeros((len(t), 10), dtype=bool)
+    valid[:, 1] = True
+    return song, t, tips, valid
+
+
+@pytest.mark.parametrize("t0", [0.0, 2.0])
+def test_visual_offset_on_a_clock_that_starts_late(t0):
+    # The first fingertip sample need not be at video time 0 (a container's start time).
+    song, t, tips, valid = _one_key_song_and_tips(3.3, t0)
+    est = fingering.visual_offset(song, t, tips, valid)
+    assert est.offset_s == pytest.approx(3.3, abs=0.02)
+
+
+def test_visual_offset_follows_the_finger_coming_down():
+    """Cover alone puts the strike anywhere within the lift before it (the key sounds until the
+    lift begins); the fingertip coming down fixes it at the onset, not at the lift."""
+    song, t, tips, valid = _one_key_song_and_tips(1.5, 0.0)
+    est = fingering.visual_offset(song, t, tips, valid)
+    assert est.offset_s == pytest.approx(1.5, abs=0.02)
+
+
+def test_visual_offset_with_depth_sitting_above_the_keys():
+    # Monocular depth 3 cm high everywhere: "low" is measured from the finger's own floor.
+    song, t, tips, valid = _one_key_song_and_tips(1.5, 0.0, z_bias=0.03)
+    est = fingering.visual_offset(song, t, tips, valid)
+    assert est.offset_s == pytest.approx(1.5, abs=0.02)
+    assert est.cover > 0.8
