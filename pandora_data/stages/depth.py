@@ -2,11 +2,11 @@
 
 Inputs are hands.parquet (track) and keyboard.json (calibrate). For every frame and finger:
 
-* **x, y** come from the keyboard homography applied to the fingertip *pad* pixel (the MediaPipe
-  tip landmark is the end of the finger; the pad that touches a key lies a little toward the DIP
-  joint, see :data:`PAD_FRACTION`). The homography maps the white-key-top plane; a fingertip above
-  that plane is displaced by parallax, so when a camera can be recovered from the homography the
-  point is slid along the pixel's viewing ray to its height instead.
+* **x, y** come from the keyboard homography applied to the fingertip's *contact* pixel, where
+  the finger meets the key seen from above: a little beyond MediaPipe's tip landmark along the
+  DIP->tip line (:data:`CONTACT_FRACTION`). The homography maps the white-key-top plane; a
+  fingertip above that plane is displaced by parallax, so when a camera can be recovered from the
+  homography the point is slid along the pixel's viewing ray to its height instead.
 * **z** is fused from up to three sources:
 
   1. a depth backend's relative depth map (``depth.backend=depth-anything``), calibrated per
@@ -61,6 +61,12 @@ from pandora_data.vision import depth as depth_backends
 # from the tip (~7 mm on a ~22 mm phalanx). Expressed as a fraction of the tip->DIP image segment
 # it scales with the hand's apparent size, so no metric conversion is needed.
 PAD_FRACTION = 0.3
+# Where the finger touches the key, seen from above (x, y only), as a fraction of the same tip->DIP
+# segment: negative is beyond the tip landmark, which sits inside the fingertip, short of its end.
+# Measured on the real overhead clips t13 / v10 (onset fingertip over the key that sounds, x and y):
+# 45 % / 42 % at +0.3 (the pad, then 96 % of v10's black-key presses lay in front of the black
+# key's end), 58 % / 80 % at 0, 62 % / 92 % at -0.3, 62 % / 90 % at -0.5.
+CONTACT_FRACTION = -0.3
 _DIP_LANDMARKS = (3, 7, 11, 15, 19)  # the joint behind each tip (thumb: IP joint)
 _MCP_LANDMARKS = (5, 9, 13, 17)  # index..little knuckles: the hand's height reference
 _WRIST, _MIDDLE_MCP = 0, 9
@@ -625,7 +631,7 @@ def lift_song(hands: dict[str, np.ndarray], keyboard: dict[str, Any],
         px = np.asarray(hands[f"{side}.landmarks_px"], dtype=float)
         pres = np.asarray(hands[f"{side}.present"], dtype=bool)
         sl = slice(first, first + 5)
-        pads_px[:, sl] = px[:, tips] + PAD_FRACTION * (px[:, dips] - px[:, tips])
+        pads_px[:, sl] = px[:, tips] + CONTACT_FRACTION * (px[:, dips] - px[:, tips])
         z_mp[:, sl] = white_top + mediapipe_heights(
             px, np.asarray(hands[f"{side}.landmarks_z"], dtype=float),
             np.asarray(hands[f"{side}.world"], dtype=float), image_size[0], up_cam
@@ -821,6 +827,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         **fit_fig,
         **figures,
         "pad_fraction": PAD_FRACTION,
+        "contact_fraction": CONTACT_FRACTION,
     }
     meta = {"backend": name, "stride": report["stride"], "width": size[0], "height": size[1],
             "fps": hmeta.get("fps"), "plane_fit_residual_m": fit_fig["plane_fit_residual_m"],
@@ -852,7 +859,8 @@ def _params(ctx: StageContext) -> dict[str, Any]:
     return {"backend": backend.name if backend is not None else "plane",
             "weights": str(backend.weights) if backend is not None else None,
             "stride": o["stride"] if backend is not None else None,
-            "pad_fraction": PAD_FRACTION, "calibrate_heights": o["calibrate_heights"],
+            "pad_fraction": PAD_FRACTION, "contact_fraction": CONTACT_FRACTION,
+            "calibrate_heights": o["calibrate_heights"],
             "calibration": [_CALIB_PERCENTILE, _CALIB_TARGET_M, _CALIB_MIN_FRAMES]}
 
 

@@ -231,6 +231,7 @@ def _hands_columns(n: int, present_right: np.ndarray | None = None,
             cols[f"{sd}.world"].append((pc - pc.mean(0)).astype(np.float32))
             tips, dips = list(tables.FINGERTIP_LANDMARKS), [3, 7, 11, 15, 19]
             pad = P[tips] + stage.PAD_FRACTION * (P[dips] - P[tips]) - [0, 0, HALF_T]
+            pad[:, :2] = (P[tips] + stage.CONTACT_FRACTION * (P[dips] - P[tips]))[:, :2]
             first = 0 if sd == "right" else 5
             pads[first:first + 5] = pad if present else np.nan
         truth.append(pads)
