@@ -26,7 +26,7 @@ import numpy as np
 
 from pandora_data.piano import KeyboardGeometry, geometry
 from pandora_data.robot.schedule import NO_KEY, press_starts
-from pandora_data.schema import FINGERS_PER_HAND, NUM_FINGERS
+from pandora_data.schema import NUM_FINGERS, is_thumb
 
 _MM = 1e3
 _AXES = ("x", "y", "z")
@@ -70,7 +70,7 @@ def press_offsets(points: np.ndarray, keys: np.ndarray, fingers: np.ndarray,
     """
     geo = geo or geometry()
     keys = np.asarray(keys, dtype=np.int64)
-    thumb = (np.asarray(fingers) % FINGERS_PER_HAND == 0).astype(np.int64)
+    thumb = is_thumb(np.asarray(fingers)).astype(np.int64)
     return np.asarray(points, dtype=np.float64) - geo.press_points()[thumb, keys]
 
 
