@@ -33,6 +33,7 @@ from pandora_data.vision.lifting import (
     CALIB_MIN_FRAMES,
     CALIB_PERCENTILE,
     CALIB_TARGET_M,
+    CONTACT_FRACTION,
     PAD_FRACTION,
     depth_heights,
     lift_song,
@@ -144,6 +145,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         **fit_fig,
         **figures,
         "pad_fraction": PAD_FRACTION,
+        "contact_fraction": CONTACT_FRACTION,
     }
     meta = {"backend": name, "stride": report["stride"], "width": size[0], "height": size[1],
             "fps": hmeta.get("fps"), "plane_fit_residual_m": fit_fig["plane_fit_residual_m"],
@@ -175,7 +177,8 @@ def _params(ctx: StageContext) -> dict[str, Any]:
     return {"backend": backend.name if backend is not None else "plane",
             "weights": str(backend.weights) if backend is not None else None,
             "stride": o.stride if backend is not None else None,
-            "pad_fraction": PAD_FRACTION, "calibrate_heights": o.calibrate_heights,
+            "pad_fraction": PAD_FRACTION, "contact_fraction": CONTACT_FRACTION,
+            "calibrate_heights": o.calibrate_heights,
             "calibration": [CALIB_PERCENTILE, CALIB_TARGET_M, CALIB_MIN_FRAMES]}
 
 

@@ -2,10 +2,10 @@
 
 For every frame and finger:
 
-* **x, y** come from the keyboard homography applied to the fingertip *pad* pixel (the MediaPipe
-  tip landmark is the end of the finger; the pad that touches a key lies a little toward the DIP
-  joint, see :data:`PAD_FRACTION`). When a camera can be recovered from the homography the point
-  is slid along the pixel's viewing ray to its height (:mod:`pandora_data.vision.camera`).
+* **x, y** come from the keyboard homography applied to the fingertip's *contact* pixel, where
+  the finger meets the key seen from above: a little beyond MediaPipe's tip landmark along the
+  DIP->tip line (:data:`CONTACT_FRACTION`). When a camera can be recovered from the homography the
+  point is slid along the pixel's viewing ray to its height (:mod:`pandora_data.vision.camera`).
 * **z** is fused from up to three sources:
 
   1. a depth backend's relative depth map, calibrated per frame against the keyboard
@@ -53,6 +53,12 @@ from pandora_data.vision.hands import MIDDLE_MCP, WRIST
 # from the tip (~7 mm on a ~22 mm phalanx). Expressed as a fraction of the tip->DIP image segment
 # it scales with the hand's apparent size, so no metric conversion is needed.
 PAD_FRACTION = 0.3
+# Where the finger touches the key, seen from above (x, y only), as a fraction of the same tip->DIP
+# segment: negative is beyond the tip landmark, which sits inside the fingertip, short of its end.
+# Measured on the real overhead clips t13 / v10 (onset fingertip over the key that sounds, x and y):
+# 45 % / 42 % at +0.3 (the pad, then 96 % of v10's black-key presses lay in front of the black
+# key's end), 58 % / 80 % at 0, 62 % / 92 % at -0.3, 62 % / 90 % at -0.5.
+CONTACT_FRACTION = -0.3
 _DIP_LANDMARKS = (3, 7, 11, 15, 19)  # the joint behind each tip (thumb: IP joint)
 _MCP_LANDMARKS = (5, 9, 13, 17)  # index..little knuckles: the hand's height reference
 # MediaPipe landmarks follow the finger's centre line; the pad is half a finger thickness below
@@ -232,7 +238,7 @@ def lift_song(hands: dict[str, np.ndarray], keyboard: dict[str, Any],
         px = np.asarray(hands[f"{side}.landmarks_px"], dtype=float)
         pres = np.asarray(hands[f"{side}.present"], dtype=bool)
         sl = hand_fingers(hand)
-        pads_px[:, sl] = px[:, tips] + PAD_FRACTION * (px[:, dips] - px[:, tips])
+        pads_px[:, sl] = px[:, tips] + CONTACT_FRACTION * (px[:, dips] - px[:, tips])
         z_mp[:, sl] = white_top + mediapipe_heights(
             px, np.asarray(hands[f"{side}.landmarks_z"], dtype=float),
             np.asarray(hands[f"{side}.world"], dtype=float), image_size[0], up_cam
