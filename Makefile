@@ -13,7 +13,7 @@ DEMO_RUN := runs/demo
 DEMO_TRAIN := --epochs 100 --batch-size 32 --down-dims 64,128,256 --lr 1e-3 --prediction sample
 FINETUNE := --iterations 2 --rollouts-per-iter 2
 
-.PHONY: setup setup-test demo test lint bench clean interop
+.PHONY: setup setup-test demo test lint bench clean interop interop-check _interop
 
 setup:
 	@scripts/setup.sh dev
@@ -35,14 +35,24 @@ demo: setup
 
 test: setup-test
 	$(VENV)/python -m pytest -q -p no:cacheprovider tests
+	@$(MAKE) --no-print-directory interop-check
 
-# LeRobot 0.4.4 itself loads and iterates the demo shards (its own venv, .venv-lerobot: ~8 GB and
-# ~11 minutes the first time, then a no-op). `build` is incremental: it only rewrites the shards.
+# LeRobot 0.4.4 itself loads and iterates the demo shards, in its own venv (LeRobot pins torch < 2.11;
+# ~8 GB and ~11 minutes the first time, shared by every clone under ~/.cache/pandora, then a no-op).
+# `build` is incremental: with the demo already built it only checks the stages and rewrites nothing.
 interop: setup
-	@scripts/setup_lerobot.sh
+	@lr="$$(scripts/setup_lerobot.sh | tail -1)" && $(MAKE) --no-print-directory _interop LEROBOT_PY="$$lr/bin/python"
+
+# The step of `make test`: a LeRobot that cannot be installed (no registry) is skipped loudly; shards
+# LeRobot cannot load fail the run.
+interop-check: setup
+	@lr="$$(scripts/setup_lerobot.sh | tail -1)" || { echo "interop: SKIPPED: LeRobot 0.4.4 could not be installed (see above); run make interop when the package registry is reachable"; exit 0; }; \
+	$(MAKE) --no-print-directory _interop LEROBOT_PY="$$lr/bin/python"
+
+_interop:
 	$(VENV)/pandora-data build manifests/demo.toml --workdir $(DEMO_WORK) --out $(DEMO_SHARDS)
 	$(VENV)/pandora-data validate $(DEMO_SHARDS)
-	.venv-lerobot/bin/python scripts/lerobot_check.py $(DEMO_SHARDS) --repo-id local/demo
+	$(LEROBOT_PY) scripts/lerobot_check.py $(DEMO_SHARDS) --repo-id local/demo
 
 lint: setup
 	$(VENV)/ruff check .

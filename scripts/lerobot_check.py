@@ -15,7 +15,7 @@ Checks:
       frames they index;
     * each split loaded alone (``episodes=``): exactly its episodes' frames.
 
-Usage: .venv-lerobot/bin/python scripts/lerobot_check.py SHARDS [--repo-id local/NAME]
+Usage: ~/.cache/pandora/lerobot-0.4.4/bin/python scripts/lerobot_check.py SHARDS [--repo-id local/NAME]
 Exit status 0 when every check passes, 1 otherwise (each failure printed on one line).
 """
 
