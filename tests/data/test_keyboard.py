@@ -202,7 +202,8 @@ def test_json_document_and_overlay(partial_background):
 @pytest.fixture(scope="module")
 def t13_background():
     """The median background of a real overhead clip (8 frames) and its MIDI's pitches."""
-    from pandora_data.stages.calibrate import _midi_pitches, sample_frames
+    from pandora_data.stages.calibrate import _midi_pitches
+    from pandora_data.vision.keyboard_video import sample_frames
     from tests.conftest import fixture_path
 
     video = fixture_path("piano/overhead_flipped_t13.wmv")
