@@ -103,3 +103,20 @@ def onset_f1(key_states: np.ndarray, goals: np.ndarray,
     f1 = 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) else 1.0
     return {"precision": float(precision), "recall": float(recall), "f1": float(f1),
             "tp": int(tp), "fp": fp, "fn": fn, "n_goal": int(len(goal_on))}
+
+
+def coverage(key_states: np.ndarray, goals: np.ndarray) -> float:
+    """Key-down coverage of the goal: the fraction of goal-on (step, key) pairs with the key down.
+
+    Args:
+        key_states: (T, 88) key activations after each step.
+        goals: (T, 88) or (T, 89) goal keys per step (the sustain column is ignored).
+
+    Returns:
+        a float in [0, 1]; 1.0 when the goal has no key on.
+    """
+    pred, true = _keys(key_states), _keys(goals)
+    if len(pred) != len(true):
+        raise ValueError(f"key_states has {len(pred)} steps, goals {len(true)}")
+    on = int(true.sum())
+    return float((pred & true).sum() / on) if on else 1.0

@@ -66,6 +66,10 @@ class Feature:
         return d
 
 
+# observation.fingertips_source codes (the align stage's trajectory ``source``).
+FINGERTIPS_VIDEO, FINGERTIPS_PLANNER, FINGERTIPS_FILLED = 0, 1, 2
+
+
 def _finger_names() -> list[str]:
     return [f"{h}_{f}" for h in ("rh", "lh") for f in ("thumb", "index", "middle", "ring", "little")]
 
@@ -94,13 +98,19 @@ DATA_FEATURES: dict[str, Feature] = {
     "observation.fingertips": Feature(
         "float32", (NUM_FINGERS, 3), "m", "human fingertip targets, piano frame", names=None
     ),
+    "observation.fingertips_source": Feature(
+        "int64", (NUM_FINGERS,), "",
+        "where observation.fingertips comes from, per finger: 0 video (tracked), "
+        "1 MIDI-only planner, 2 video gap filled by interpolation",
+        names=_finger_names(), stats=False,
+    ),
     "observation.fingering": Feature(
         "float32", (NUM_FINGERS,), "", "1 where the finger should press a key at this step",
         names=_finger_names(),
     ),
     "action": Feature("float32", (ACTION_DIM,), "", "RoboPianist action, corrected expert"),
     "action.nominal": Feature(
-        "float32", (ACTION_DIM,), "", "IK action from raw human targets, before press correction"
+        "float32", (ACTION_DIM,), "", "open-loop IK action of the expert plan, before closed-loop correction"
     ),
 }
 

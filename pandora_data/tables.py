@@ -38,7 +38,8 @@ trajectory.parquet (align) -- one row per control step (schema.CONTROL_RATE_HZ),
     fingertips (10, 3) float32     human fingertip targets, piano frame (m)
     fingering (10,) float32        1 where the finger is assigned to a key sounding at this step
     key_of_finger (10,) int64      key index 0..87 the finger plays at this step, -1 if none
-    source (10,) int64             0 from video, 1 synthesized by the MIDI-only planner
+    source (10,) int64             0 from video, 1 synthesized by the MIDI-only planner, 2 video
+                                   interpolated across missing detections (schema.FINGERTIPS_*)
     meta: offset_s, episode_start_midi_s, dt
 
 keyboard.json (calibrate) -- JSON, not Parquet

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pandora_data.errors import StageError
-from pandora_data.metrics import onset_f1, robopianist_prf
+from pandora_data.metrics import coverage, onset_f1, robopianist_prf
 
 _CONTROL_TIMESTEP_S = 0.05
 _N_STEPS_LOOKAHEAD = 10
@@ -168,10 +168,10 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
 
 
 def episode_metrics(key_states: np.ndarray, goal: np.ndarray) -> dict:
-    """RoboPianist precision/recall/F1 plus note-onset F1 of one episode."""
+    """RoboPianist precision/recall/F1, note-onset F1 and key-down coverage of one episode."""
     prf = robopianist_prf(key_states, goal)
     onset = onset_f1(key_states, goal)
     return {**prf, "onset_f1": onset["f1"], "onset_precision": onset["precision"],
             "onset_recall": onset["recall"], "onsets": onset["n_goal"],
             "onsets_hit": onset["tp"], "onsets_missed": onset["fn"],
-            "onsets_wrong": onset["fp"]}
+            "onsets_wrong": onset["fp"], "coverage": coverage(key_states, goal)}

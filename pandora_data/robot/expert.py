@@ -1,5 +1,5 @@
 """The corrected expert's closed-loop controller: what it does between the planned action and
-RoboPianist's physics at every step of the replay (see :mod:`pandora_data.stages.retarget`).
+RoboPianist's physics at every step of the replay (see :mod:`pandora_data.robot.retargeter`).
 
 :class:`ClosedLoopExpert` is the ``controller`` of :func:`pandora_data.robot.env.replay`: forearm
 MPC from the measured slide state, stiffer joint servos, a press gate, online fixes from the
@@ -85,7 +85,7 @@ class ClosedLoopExpert:
     and keeps the one whose rollout plays the most onsets with the fewest wrong ones.
     """
 
-    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, plan_actions,
+    def __init__(self, ik, targets, led, goal, q_plan, cmap, cfg, plan_actions,
                  clear=None, arm=None, feedforward=None):
         from pandora_data.robot.action import _action_map
 
@@ -99,9 +99,9 @@ class ClosedLoopExpert:
         self.want = q_plan @ self.mat.T
         # Per hand actuator, the gain on its last tracking error: the wrist's own (see
         # ``retarget.wrist_kp``), the others' ``joint_kp``.
-        self.kp = np.array([params["wrist_kp"] if "_A_WRJ" in name else params["joint_kp"]
+        self.kp = np.array([cfg.wrist_kp if "_A_WRJ" in name else cfg.joint_kp
                             for hand in ik.scene.actuator_names for name in hand])
-        # Learnt between passes (:func:`pandora_data.stages.retarget.learn_feedforward`), added
+        # Learnt between passes (:func:`pandora_data.robot.ilc.learn_feedforward`), added
         # to each step's hand-actuator commands.
         self.feedforward = (np.zeros((n, schema.ACTION_DIM - 1)) if feedforward is None
                             else np.asarray(feedforward, dtype=np.float64))
@@ -112,7 +112,7 @@ class ClosedLoopExpert:
         self.chosen = 0
         # Forearm MPC: (terms, servos, lo, hi) from servo_forearm, or None (open-loop plan).
         self.arm_terms, self.servos, self.arm_lo, self.arm_hi = arm if arm else (None,) * 4
-        self.gate_m = params["gate_mm"] * 1e-3
+        self.gate_m = cfg.gate_mm * 1e-3
         self.state = {
             "joint_corr": np.zeros(schema.ACTION_DIM - 1),
             "lift": np.zeros(schema.NUM_FINGERS), "deep": np.zeros(schema.NUM_FINGERS),
@@ -123,7 +123,7 @@ class ClosedLoopExpert:
         self.mod_z = np.zeros((n, schema.NUM_FINGERS))  # chosen corrections (m)
         self.mod_y = np.zeros((n, schema.NUM_FINGERS))
         self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
-        self.lookahead = params["lookahead"]
+        self.lookahead = cfg.lookahead
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
         self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)

@@ -29,14 +29,12 @@ import mujoco
 import numpy as np
 
 from pandora_data.piano import geometry
+from pandora_data.robot.config import DEFAULT_CLEARANCE_M, DEFAULT_PRESS_DEPTH_M, MIN_HAND_GAP_M
 from pandora_data.robot.scene import COUPLED_JOINTS, HAND_PREFIXES, HandsScene, hands_scene
 from pandora_data.schema import FINGERS_PER_HAND, NUM_FINGERS
 
 _SOLVER = "daqp"
 _DT_S = 0.05  # one control step (schema.CONTROL_TIMESTEP_S); velocity limits act per step
-_DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
-_DEFAULT_CLEARANCE_M = 0.015
-_DEFAULT_MIN_HAND_GAP_M = 0.155  # forearm-to-forearm y distance; the forearms are 15 cm wide
 _DEFAULT_MAX_ITERS = 12
 _SETTLE_SOLVES = 4  # extra solves of the first step, from the rest pose
 _DEFAULT_TOL_M = 5e-4  # stop iterating once every active fingertip is within 0.5 mm
@@ -67,10 +65,10 @@ class IKOptions:
         tol_m: per-fingertip error at which iterating stops (m).
     """
 
-    press_depth_m: float = _DEFAULT_PRESS_DEPTH_M
-    clearance_m: float = _DEFAULT_CLEARANCE_M
+    press_depth_m: float = DEFAULT_PRESS_DEPTH_M
+    clearance_m: float = DEFAULT_CLEARANCE_M
     hand_scale: float = 1.0
-    min_hand_gap_m: float = _DEFAULT_MIN_HAND_GAP_M
+    min_hand_gap_m: float = MIN_HAND_GAP_M
     max_iters: int = _DEFAULT_MAX_ITERS
     tol_m: float = _DEFAULT_TOL_M
 
@@ -78,8 +76,8 @@ class IKOptions:
 def robot_targets(
     fingertips: np.ndarray,
     key_of_finger: np.ndarray,
-    press_depth_m: float | np.ndarray = _DEFAULT_PRESS_DEPTH_M,
-    clearance_m: float = _DEFAULT_CLEARANCE_M,
+    press_depth_m: float | np.ndarray = DEFAULT_PRESS_DEPTH_M,
+    clearance_m: float = DEFAULT_CLEARANCE_M,
     hand_scale: float = 1.0,
 ) -> np.ndarray:
     """Maps human fingertip targets to robot fingertip targets.

@@ -31,6 +31,8 @@ _REG = 1e-4  # weight of (u - x*)^2: keeps free-time commands from wandering
 _SMOOTH = 1e-4  # weight of (u_t - u_{t-1})^2
 _ACTIVE_SET_ITERS = 30
 _BOUND_TOL = 1e-9  # m
+_SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
+_SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
 
 
 @dataclass(frozen=True)
@@ -247,3 +249,57 @@ def _mpc_matrices(model: ServoModel, h: int) -> tuple[np.ndarray, ...]:
     for arr in (g_x, g_v, diff):
         arr.setflags(write=False)
     return g_x, g_v, fx, fv, diff
+
+
+def servo_forearm(q_ik: np.ndarray, led: np.ndarray, guided: np.ndarray | None,
+                  tx_ty_qpos: list[np.ndarray], servos, lo: np.ndarray, hi: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Forearm commands planned against the servos' dynamics (:func:`plan_commands`).
+
+    Where a hand presses, holds or approaches a key (``guided`` steps), its forearm must be where
+    the IK put it and at rest; while the hand is free, it should already be heading for its next
+    press, weakly. The commands are solved for directly, so a leap starts as soon as the hand is
+    free, with whatever overshoot in the command the ctrlrange allows.
+
+    Args:
+        q_ik: (T, nq) IK solution.
+        led: (T, 10) key each finger is commanded to press (-1 none).
+        guided: (T, 10) bool, approach and lift steps
+            (:func:`pandora_data.robot.plan.approach_and_lift`), or None.
+        tx_ty_qpos: per hand, the qpos addresses of forearm_tx and forearm_ty.
+        servos: per hand, the (tx, ty) :class:`~pandora_data.robot.servo.ServoModel`.
+        lo, hi: (2, 2) ctrlranges of those actuators.
+
+    Returns:
+        ((T, nq) NaN except the predicted forearm positions, to hold in the IK;
+         (T, 4) commands in RoboPianist's forearm action order (right tx, ty, left tx, ty);
+         (3, T, 4) the plan's target, position weight and velocity weight per step and action,
+         which the expert's forearm MPC re-solves over its horizon).
+    """
+    t_len = len(q_ik)
+    fixed = np.full(q_ik.shape, np.nan)
+    cmds = np.zeros((t_len, 4))
+    terms = np.zeros((3, t_len, 4))  # target, weight, velocity weight per forearm action
+    for h, adr in enumerate(tx_ty_qpos):
+        f = slice(5 * h, 5 * h + 5)
+        pressing = (led[:, f] >= 0).any(axis=1)
+        busy = pressing.copy()
+        if guided is not None:
+            busy |= guided[:, f].any(axis=1)
+        w = np.where(busy, 1.0, _SERVO_FREE_W)
+        wv = np.where(pressing, _SERVO_VEL_W, 0.0)
+        for j, a in enumerate(adr):
+            tgt = q_ik[:, a].copy()
+            nxt = tgt[-1]
+            # Free and approach steps: where the hand's next press wants it (the IK of a
+            # hovering hand compromises between its fingers' targets and stays behind).
+            for t in range(t_len - 1, -1, -1):
+                if pressing[t]:
+                    nxt = tgt[t]
+                else:
+                    tgt[t] = nxt
+            u, x = plan_commands(servos[h][j], tgt, w, wv, float(lo[h, j]), float(hi[h, j]))
+            fixed[:, a] = x
+            cmds[:, 2 * h + j] = u
+            terms[:, :, 2 * h + j] = tgt, w, wv
+    return fixed, cmds, terms

@@ -48,7 +48,9 @@ _DRIFT_WINDOW_S = 8.0
 _DRIFT_SEARCH_S = 0.3
 _DRIFT_MIN_WINDOWS = 3
 _DRIFT_MIN_CONF = 0.2
-SOURCE_VIDEO, SOURCE_PLANNER = 0, 1
+SOURCE_VIDEO, SOURCE_PLANNER, SOURCE_FILLED = 0, 1, 2  # schema.FINGERTIPS_*
+# A video fingertip interpolated across missing detections: no valid sample this close.
+_FILLED_S = 0.04  # over one frame period of a 25-30 fps video
 _OCTAVE_SHIFTS = (0, -1, 1)
 _OCTAVE_GAIN = 1.5  # an octave shift must explain this many times more fingertip-on-key time
 # A MIDI-only episode starts this long before its first onset, so that the hands have time to
@@ -159,6 +161,19 @@ def _video_span(ctx: StageContext, tips, audio: np.ndarray | None) -> tuple[floa
     except Exception:  # noqa: BLE001 - an unreadable video was fetch's/track's problem to report
         return None
     return None
+
+
+def _filled(times: np.ndarray, fp_t: np.ndarray, fp_xyz: np.ndarray, fp_valid: np.ndarray
+            ) -> np.ndarray:
+    """(m, 10) bool: no valid fingertip sample within ``_FILLED_S`` of each query time."""
+    out = np.ones((len(times), NUM_FINGERS), dtype=bool)
+    for f in range(NUM_FINGERS):
+        t = fp_t[fp_valid[:, f] & np.isfinite(fp_xyz[:, f]).all(axis=1)]
+        if len(t):
+            i = np.clip(np.searchsorted(t, times), 1, max(len(t) - 1, 1))
+            near = np.minimum(np.abs(t[i - 1] - times), np.abs(t[np.minimum(i, len(t) - 1)] - times))
+            out[:, f] = near > _FILLED_S
+    return out
 
 
 def octave_search(ctx: StageContext, song: MidiSong, tips) -> tuple[MidiSong, int, dict]:
@@ -334,6 +349,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         vt, vok = fing.sample(np.arange(n_steps) * dt + to_video, *tips)
         tip_targets[vok] = vt[vok].astype(np.float32)
         source[vok] = SOURCE_VIDEO
+        source[vok & _filled(np.arange(n_steps) * dt + to_video, *tips)] = SOURCE_FILLED
 
     write_table(wd.notes, {
         "pitch": ep.pitch, "onset_s": ep.onset_s, "offset_s": ep.offset_s,
@@ -357,7 +373,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "episode_start_midi_s": start, "duration_s": n_steps * dt, "steps": n_steps,
         "notes": int(ep.n_notes), "notes_in_midi": int(song.n_notes),
         "drift_per_s": drift, "drift_windows": n_drift,
-        "fingertips_from_video": float((source == SOURCE_VIDEO).mean()),
+        "fingertips_from_video": float((source != SOURCE_PLANNER).mean()),
+        "fingertips_filled": float((source == SOURCE_FILLED).mean()),
         "notes_fingered_from_video": float((src_n == SOURCE_VIDEO).mean()) if ep.n_notes else 0.0,
         "mean_note_confidence": float(conf_n.mean()) if ep.n_notes else 0.0,
         "planner_cost": pl.cost, "warnings": warnings,

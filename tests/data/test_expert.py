@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pandora_data.robot.config import RetargetConfig
 from pandora_data.robot.env import make_env
 from pandora_data.robot.expert import ContactMap
 from pandora_data.robot.sim import MjView
@@ -58,7 +59,7 @@ def test_learnt_feedforward_lowers_the_tracking_error_in_physics(tmp_path):
     from pandora_data.robot.env import replay
     from pandora_data.robot.expert import ClosedLoopExpert
     from pandora_data.robot.ik import HandsIK
-    from pandora_data.stages.retarget import learn_feedforward
+    from pandora_data.robot.ilc import learn_feedforward
 
     midi = write_one_note_midi(tmp_path / "one.mid", seconds=1.5)
     env = make_env(midi)
@@ -70,13 +71,13 @@ def test_learnt_feedforward_lowers_the_tracking_error_in_physics(tmp_path):
     led = np.full((n, 10), -1)
     guided = np.zeros((n, 10), dtype=bool)
     guided[:, :5] = True  # the right hand "plays" throughout, the left is idle
-    params = {"joint_kp": 0.0, "wrist_kp": 0.0, "gate_mm": 0.0, "lookahead": False}
+    cfg = RetargetConfig(joint_kp=0.0, wrist_kp=0.0, gate_mm=0.0, lookahead=False)
     goal = np.zeros((n, 89), dtype=np.float32)
     cmap = ContactMap(env)
     ff = np.zeros((n, 44))
     rms = []
     for _ in range(3):
-        expert = ClosedLoopExpert(ik, targets, led, goal, q_plan, cmap, params, act,
+        expert = ClosedLoopExpert(ik, targets, led, goal, q_plan, cmap, cfg, act,
                                   feedforward=ff)
         rep = replay(act, midi, env=env, controller=expert)
         err = expert.tracking_error

@@ -83,7 +83,7 @@ def test_bad_trajectory_is_one_clear_error(song_dir):
 
 def test_release_for_jumps_frees_the_hand_before_a_leap():
     from pandora_data.piano import pitch_to_key
-    from pandora_data.stages.retarget import release_for_jumps
+    from pandora_data.robot.plan import release_for_jumps
 
     led = np.full((30, 10), -1)
     bass, chord, near = pitch_to_key(36), pitch_to_key(55), pitch_to_key(38)
@@ -112,8 +112,7 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
 def test_servo_forearm_moves_during_free_time_and_arrives():
     """A 15 cm leap of the left forearm between two presses: commanded early, there on time."""
     from pandora_data.robot.scene import hands_scene
-    from pandora_data.robot.servo import forearm_servos
-    from pandora_data.stages.retarget import servo_forearm
+    from pandora_data.robot.servo import forearm_servos, servo_forearm
 
     t_len, nq = 40, 52
     q = np.zeros((t_len, nq))
@@ -138,7 +137,7 @@ def test_servo_forearm_moves_during_free_time_and_arrives():
 
 def test_hand_over_gives_the_thumb_a_note_and_rolls_a_chord_it_cannot():
     from pandora_data.piano import geometry
-    from pandora_data.stages.retarget import hand_over
+    from pandora_data.robot.plan import hand_over
 
     g = geometry()
     t_len = 20
@@ -159,7 +158,7 @@ def test_hand_over_gives_the_thumb_a_note_and_rolls_a_chord_it_cannot():
 
 
 def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
-    from pandora_data.stages.retarget import _APPROACH_STEPS, _shape_ahead
+    from pandora_data.robot.plan import APPROACH_STEPS, shape_ahead
 
     t_len = 12
     targets = np.zeros((t_len, 10, 3))
@@ -167,8 +166,8 @@ def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
     targets[8:, 5:, 1] = -0.30  # the human's left hand gets to the new position at step 8
     led = np.full((t_len, 10), -1)
     led[7:10, 9] = 18  # pinky press, led one step before that onset
-    _shape_ahead(targets, led, base=1)
-    lo = 7 - _APPROACH_STEPS
+    shape_ahead(targets, led, base=1)
+    lo = 7 - APPROACH_STEPS
     assert np.allclose(targets[lo:8, 5:9, 1], -0.30)  # the other fingers go along
     assert np.allclose(targets[:lo, 5:9, 1], -0.05)
     assert np.allclose(targets[:, :5, 1], 0.0)  # the right hand is untouched
@@ -176,7 +175,7 @@ def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
 
 def test_learn_feedforward_learns_only_where_the_hand_plays():
     from pandora_data.robot.action import FOREARM_ACTIONS
-    from pandora_data.stages.retarget import learn_feedforward
+    from pandora_data.robot.ilc import learn_feedforward
 
     n = 6
     err = np.ones((n, 44))

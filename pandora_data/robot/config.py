@@ -1,0 +1,138 @@
+"""The retarget stage's options, one frozen and validated dataclass (:class:`RetargetConfig`).
+
+Every knob of the retargeting (plan, IK, closed-loop expert, learning passes) has its default and
+unit here and nowhere else; :func:`RetargetConfig.from_options` reads the ``retarget.*`` options
+of a song (manifest or command line), and :meth:`RetargetConfig.params` is what the stage hashes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from pandora_data.errors import PandoraError
+
+# The defaults with one home (the IK's :class:`~pandora_data.robot.ik.IKOptions` and the MIDI-only
+# planner use these too).
+DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
+DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
+MIN_HAND_GAP_M = 0.155  # forearm-to-forearm y distance; the forearm meshes are ~15 cm wide
+
+_PREFIX = "retarget."
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """Options of the retarget stage (``retarget.<name>`` in a manifest or on the command line).
+
+    Attributes:
+        press_depth_m: how far below the key top a pressing fingertip is aimed (m).
+        clearance_m: hovering fingertips stay this far above the keys under them (m).
+        correction_passes: closed-loop passes after the first, with learnt feed-forward (count).
+            Each costs a closed-loop replay. Nocturne, onset F1 of the kept pass averaged over
+            press depths 9.7/10/10.3 mm: 0.865 (none), 0.904 (4), 0.905 (7).
+        ilc_gain: learning gain on the last pass's tracking errors (1). Nocturne (4 passes): 0.888
+            with the errors of every step, 0.896 at 0.8, 0.882 with the errors a step ahead.
+        hand_scale: robot / human hand size ratio applied to the human fingertips (1).
+        lead_steps: a press is commanded this many control steps before its goal onset (steps).
+        hold_steps: a press is held this many control steps past its goal release (steps): a key
+            commanded up at step t is already up after step t.
+        min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
+        hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
+        transport_speed: forearm travel speed the press schedule leaves time for (m/s).
+        drop_mm: a press whose IK error stays above this is dropped or handed over (mm).
+        gate_mm: a finger this far (y) from its key when it should come down waits above (mm).
+            Nocturne onset F1: 0.79-0.81 at 8 and 14 mm against 0.838 at 11.
+        forearm_mpc: re-plan the forearm commands from the measured slides every step.
+        joint_kp: gain on the last step's tracking error of the hand joints (1). Nocturne
+            before the lookahead: 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0).
+        wrist_kp: the wrist's gain on its tracking error (1). Its servo is weak (kp 8 N m/rad):
+            nocturne 0.839 at 0.3, 0.865 at 0.8.
+        lookahead: before each press, play the next steps on a copy of the physics with a few
+            corrections and keep the best.
+    """
+
+    press_depth_m: float = DEFAULT_PRESS_DEPTH_M
+    clearance_m: float = DEFAULT_CLEARANCE_M
+    correction_passes: int = 4
+    ilc_gain: float = 0.5
+    hand_scale: float = 1.0
+    lead_steps: int = 1
+    hold_steps: int = -1
+    min_hand_gap_m: float = MIN_HAND_GAP_M
+    hover_weight: float = 0.2
+    transport_speed: float = 0.6
+    drop_mm: float = 8.0
+    gate_mm: float = 11.0
+    forearm_mpc: bool = True
+    joint_kp: float = 0.3
+    wrist_kp: float = 0.8
+    lookahead: bool = True
+
+    def __post_init__(self) -> None:
+        checks = {
+            "press_depth_m": 0.0 <= self.press_depth_m <= 0.03,
+            "clearance_m": 0.0 <= self.clearance_m <= 0.1,
+            "correction_passes": 0 <= self.correction_passes <= 50,
+            "ilc_gain": 0.0 <= self.ilc_gain <= 2.0,
+            "hand_scale": 0.5 <= self.hand_scale <= 2.0,
+            "lead_steps": 0 <= self.lead_steps <= 5,
+            "hold_steps": -5 <= self.hold_steps <= 5,
+            "min_hand_gap_m": 0.0 <= self.min_hand_gap_m <= 0.5,
+            "hover_weight": 0.0 <= self.hover_weight <= 10.0,
+            "transport_speed": self.transport_speed >= 0.0,
+            "drop_mm": self.drop_mm >= 0.0,
+            "gate_mm": self.gate_mm >= 0.0,
+            "joint_kp": 0.0 <= self.joint_kp <= 5.0,
+            "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            k = bad[0]
+            raise PandoraError(f"option retarget.{k} = {getattr(self, k)!r} is out of range; "
+                               f"see RetargetConfig in pandora_data/robot/config.py")
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> RetargetConfig:
+        """The config of a song's ``retarget.*`` options (strings from the CLI are parsed).
+
+        Raises:
+            PandoraError: an unknown ``retarget.*`` key or a value of the wrong type.
+        """
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kw = {}
+        for key, value in options.items():
+            if not key.startswith(_PREFIX):
+                continue
+            name = key[len(_PREFIX):]
+            if name not in fields:
+                raise PandoraError(f"unknown option {key!r}; retarget options are: "
+                                   + ", ".join(_PREFIX + n for n in fields))
+            kw[name] = _cast(key, value, type(getattr(cls, name)))
+        return cls(**kw)
+
+    def params(self) -> dict[str, Any]:
+        """The options as a plain dict (hashed by the runner as the stage's params)."""
+        return dataclasses.asdict(self)
+
+
+def _cast(key: str, value: Any, kind: type) -> Any:
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low not in _TRUE + _FALSE:
+                    raise ValueError(value)
+                return low in _TRUE
+            return bool(value)
+        if kind is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        return float(value)
+    except (TypeError, ValueError):
+        raise PandoraError(f"option {key} = {value!r} is not a {kind.__name__}; "
+                           "fix it in the manifest or on the command line") from None

@@ -1,0 +1,304 @@
+"""Retargeting one song: the expert plan's IK and actions, and the closed-loop passes.
+
+The retarget stage (:mod:`pandora_data.stages.retarget`) runs these in order:
+
+1. :func:`schedule_presses`: presses the IK cannot reach are handed to the other hand's thumb,
+   rolled, or dropped (:mod:`pandora_data.robot.plan`).
+2. :func:`plan_expert`: the plan's targets, their IK with the forearms planned against their
+   servos (:func:`pandora_data.robot.servo.servo_forearm`), and its open-loop action (the
+   episode's ``action.nominal``).
+3. :func:`correct`: closed-loop passes of :class:`~pandora_data.robot.expert.ClosedLoopExpert`
+   in RoboPianist's physics with learnt feed-forward between them
+   (:func:`pandora_data.robot.ilc.learn_feedforward`); the best pass is kept.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pandora_data import schema
+from pandora_data.robot.action import FOREARM_ACTIONS
+from pandora_data.robot.config import RetargetConfig
+from pandora_data.robot.plan import APPROACH_STEPS, expert_targets, hand_over, ik_masks, press_end
+from pandora_data.robot.schedule import press_starts
+
+_DROP_CHECK_STEPS = 3  # nocturne: 16 presses dropped with 2 (onset F1 0.724), 10 with 3 (0.731)
+
+
+@dataclass
+class Timings:
+    """Where the stage's time went (s), and the IK's work."""
+
+    ik_s: float = 0.0
+    replay_s: float = 0.0
+    online_s: float = 0.0
+    ik_frames: int = 0
+    ik_iters: int = 0
+
+
+class Retargeter:
+    """IK, action mapping and physics replay for one song.
+
+    Args:
+        cfg: the retarget options.
+        midi: the episode's MIDI (``aligned.mid``), which RoboPianist plays.
+        progress: optional ``progress(desc, total, done)``.
+    """
+
+    def __init__(self, cfg: RetargetConfig, midi: Path,
+                 progress: Callable[[str, int, int], None] | None = None):
+        from pandora_data.robot.action import _action_map
+        from pandora_data.robot.env import make_env
+        from pandora_data.robot.ik import HandsIK, IKOptions
+        from pandora_data.robot.servo import forearm_servos
+
+        self.cfg = cfg
+        self.midi = midi
+        self.progress = progress or (lambda desc, total, done: None)
+        self.ik = HandsIK(IKOptions(press_depth_m=cfg.press_depth_m, clearance_m=cfg.clearance_m,
+                                    hand_scale=cfg.hand_scale, min_hand_gap_m=cfg.min_hand_gap_m))
+        self.env = make_env(midi)
+        s = self.ik.scene
+        self.forearm_qpos = [np.array([s.tx_qpos[h], s.joint_qpos(s.joint_names[h][-1])])
+                             for h in range(2)]
+        self.servos = forearm_servos(s, schema.CONTROL_TIMESTEP_S)
+        _, lo, hi = _action_map(s)
+        self.arm_lo = lo[FOREARM_ACTIONS].reshape(2, 2)
+        self.arm_hi = hi[FOREARM_ACTIONS].reshape(2, 2)
+        self.timings = Timings()
+
+    @property
+    def steps(self) -> int:
+        """RoboPianist's episode length for the MIDI (control steps)."""
+        return len(self.env.task._notes)
+
+    def solve(self, targets: np.ndarray, clear: np.ndarray | None = None,
+              weights: np.ndarray | None = None, fixed: np.ndarray | None = None):
+        """:meth:`HandsIK.solve_trajectory`, timed."""
+        t0 = time.perf_counter()
+        res = self.ik.solve_trajectory(targets, clear=clear, weights=weights, fixed=fixed)
+        self.timings.ik_s += time.perf_counter() - t0
+        self.timings.ik_frames += len(targets)
+        self.timings.ik_iters += int(res.iterations.sum())
+        return res
+
+    def to_actions(self, qpos: np.ndarray, sustain: np.ndarray) -> np.ndarray:
+        """(T, 45) RoboPianist actions of an IK trajectory, with the servo-lag feed-forward.
+
+        The episode starts from RoboPianist's zero pose: the feed-forward sees that first sample,
+        so the first steps are commanded hard enough to get there in time.
+        """
+        from pandora_data.robot.action import lead_compensate, qpos_to_action
+
+        start = qpos_to_action(np.zeros(self.ik.scene.model.nq), sustain[:1])[None]
+        act = np.concatenate([start, qpos_to_action(qpos, sustain)])
+        return lead_compensate(act, schema.CONTROL_TIMESTEP_S)[1:]
+
+    def replay(self, actions: np.ndarray, controller=None):
+        """:func:`pandora_data.robot.env.replay` on this song's env, timed."""
+        from pandora_data.robot.env import replay
+
+        t0 = time.perf_counter()
+        rep = replay(actions, self.midi, env=self.env, controller=controller)
+        self.timings.replay_s += time.perf_counter() - t0
+        return rep
+
+
+@dataclass
+class Schedule:
+    """The press schedule after the reachability checks.
+
+    Attributes:
+        kof: (T, 10) key per finger and step, goal timing (-1 none).
+        dropped, handed_over, rolled: presses dropped, given to the other thumb, chords rolled.
+        checked: the last check's IK, where it kept every press (the expert's free IK), or None.
+    """
+
+    kof: np.ndarray
+    dropped: int = 0
+    handed_over: int = 0
+    rolled: int = 0
+    checked: Any = None
+
+
+def _drop_unreachable(rt: Retargeter, fingertips: np.ndarray, kof: np.ndarray
+                      ) -> tuple[np.ndarray, list[tuple[int, int, int, int]], Any]:
+    """Removes presses the IK cannot reach (beyond the hand's span, across the other hand).
+
+    An unreachable press target is not merely missed: the IK spreads its error over the hand,
+    so its finger and neighbours land between keys and strike wrong ones. One IK pass over the
+    expert targets finds presses whose finger stays more than ``retarget.drop_mm`` from its key
+    over the press's first steps; those presses become hovering (the other fingers are then
+    met exactly). (Also cutting holds whose error grows later measured worse on nocturne.)
+
+    Returns:
+        (key_of_finger without those presses, their (start, end, finger, key), the IK of the
+        schedule as given, or None when the check is off).
+    """
+    cfg = rt.cfg
+    limit = cfg.drop_mm * 1e-3
+    if limit <= 0:
+        return kof, [], None
+    targets, led, guided = expert_targets(fingertips, kof, cfg)
+    clear, weights = ik_masks(led, guided, cfg)
+    res = rt.solve(targets, clear=clear, weights=weights)
+    out = kof.copy()
+    dropped = []
+    for t, f in np.argwhere(press_starts(kof)):
+        k = kof[t, f]
+        end = press_end(kof, t, f)
+        s0 = max(t - cfg.lead_steps, 0)  # the led press starts this many steps before the onset
+        err = res.error[s0:min(s0 + _DROP_CHECK_STEPS, len(kof)), f]
+        if np.nanmin(err) > limit:
+            out[t:end, f] = -1
+            dropped.append((int(t), int(end), int(f), int(k)))
+    return out, dropped, res
+
+
+def schedule_presses(rt: Retargeter, fingertips: np.ndarray, kof: np.ndarray) -> Schedule:
+    """Drops, hands over or rolls the presses the IK cannot reach, and checks the result again."""
+    kof, unreachable, checked = _drop_unreachable(rt, fingertips, kof)
+    out = Schedule(kof=kof, dropped=len(unreachable), checked=checked)
+    if not unreachable:
+        return out
+    out.checked = None  # the check's IK was of a schedule with those presses
+    out.kof, out.handed_over, out.rolled = hand_over(kof, unreachable,
+                                                     rt.cfg.lead_steps + APPROACH_STEPS)
+    out.dropped -= out.handed_over + out.rolled
+    if out.handed_over or out.rolled:  # check the new presses (and the rest) once more
+        out.kof, again, checked = _drop_unreachable(rt, fingertips, out.kof)
+        out.dropped += len(again)
+        out.checked = None if again else checked
+    return out
+
+
+@dataclass
+class ExpertPlan:
+    """The corrected expert's open-loop plan.
+
+    Attributes:
+        targets: (T, 10, 3) fingertip targets (m).
+        led: (T, 10) the commanded press schedule (-1 none).
+        guided: (T, 10) bool, approach and lift steps.
+        clear: (T, 10) bool, fingers held above the keys.
+        ik: the IK result with the forearms where their planned commands take them.
+        actions: (T, 45) its open-loop RoboPianist action (``action.nominal``).
+        arm: the forearm MPC's ``(terms, servos, lo, hi)``, or None (open-loop forearms).
+    """
+
+    targets: np.ndarray
+    led: np.ndarray
+    guided: np.ndarray
+    clear: np.ndarray
+    ik: Any
+    actions: np.ndarray
+    arm: tuple | None
+
+
+def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
+                sustain: np.ndarray) -> ExpertPlan:
+    """Targets, IK and open-loop action of the expert.
+
+    The forearm commands are planned against the servos (:func:`servo_forearm`) from a first IK
+    with the forearms free (the last reachability check's, where it kept every press), and the IK
+    is solved again with the forearms held where those commands will take them, the fingers and
+    wrist making up the difference.
+    """
+    from pandora_data.robot.servo import servo_forearm
+
+    cfg = rt.cfg
+    targets, led, guided = expert_targets(fingertips, sched.kof, cfg)
+    clear, weights = ik_masks(led, guided, cfg)
+    n = len(targets)
+    rt.progress("retarget expert IK", n, 0)
+    free = sched.checked if sched.checked is not None else rt.solve(targets, clear, weights)
+    fixed, arm_u, terms = servo_forearm(free.qpos, led, guided, rt.forearm_qpos, rt.servos,
+                                        rt.arm_lo, rt.arm_hi)
+    res = rt.solve(targets, clear, weights, fixed=fixed)
+    rt.progress("retarget expert IK", n, n)
+    act = rt.to_actions(res.qpos, sustain)
+    act[:, FOREARM_ACTIONS] = arm_u
+    arm = (terms, rt.servos, rt.arm_lo, rt.arm_hi) if cfg.forearm_mpc else None
+    return ExpertPlan(targets, led, guided, clear, res, act, arm)
+
+
+@dataclass
+class Corrected:
+    """The kept closed-loop pass.
+
+    Attributes:
+        actions: (T, 45) the applied command (replays open loop to the same key states).
+        replay: its :class:`~pandora_data.robot.env.ReplayResult`.
+        best_pass: which pass it was (0 = the first).
+        history: per pass, its figures.
+    """
+
+    actions: np.ndarray
+    replay: Any
+    best_pass: int
+    history: list[dict] = field(default_factory=list)
+
+
+def pass_score(metrics: dict) -> tuple[float, float]:
+    """How passes are ranked: note-onset F1, then RoboPianist's per-step F1."""
+    return (round(float(metrics["onset_f1"]), 4), float(metrics["f1"]))
+
+
+def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
+            log: Callable[[str], None] = print) -> Corrected:
+    """Closed-loop passes with learnt feed-forward; the best by :func:`pass_score` is kept."""
+    from pandora_data.robot.expert import ClosedLoopExpert, ContactMap
+    from pandora_data.robot.ilc import learn_feedforward
+
+    cfg = rt.cfg
+    cmap = ContactMap(rt.env)
+    feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
+    best: Corrected | None = None
+    history: list[dict] = []
+    for p in range(cfg.correction_passes + 1):
+        expert = ClosedLoopExpert(rt.ik, plan.targets, plan.led, goal, plan.ik.qpos, cmap, cfg,
+                                  plan.actions, plan.clear, plan.arm, feedforward=feedforward)
+        t0 = time.perf_counter()
+        rep = rt.replay(plan.actions, controller=expert)
+        rt.timings.online_s += time.perf_counter() - t0
+        m = rep.metrics
+        history.append({**prf(m), "missed": int(m["onsets_missed"]),
+                        "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
+                        "gated": expert.gated, "lookahead_corrections": expert.chosen})
+        log(f"retarget pass {p}: onset F1 {m['onset_f1']:.3f}, F1 {m['f1']:.3f}, "
+            f"coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, wrong {m['onsets_wrong']}")
+        if best is None or pass_score(m) > pass_score(best.replay.metrics):
+            best = Corrected(rep.actions, rep, p)
+        if m["onset_f1"] >= 1.0 and m["coverage"] >= 1.0:
+            break
+        feedforward = learn_feedforward(feedforward, expert.tracking_error, plan.led, plan.guided,
+                                        cfg.ilc_gain)
+    best.history = history
+    return best
+
+
+def prf(m: dict) -> dict[str, float]:
+    """The replay figures a report shows, rounded."""
+    return {k: round(float(m[k]), 4)
+            for k in ("precision", "recall", "f1", "onset_f1", "coverage")}
+
+
+def max_spans(kof: np.ndarray) -> list[float]:
+    """Per hand, the widest y distance between keys its fingers hold at once (m)."""
+    from pandora_data.piano import geometry
+
+    y = geometry().center[:, 1]
+    out = []
+    for h in range(2):
+        keys = kof[:, 5 * h:5 * h + 5]
+        ys = np.where(keys >= 0, y[np.clip(keys, 0, None)], np.nan)
+        held = (keys >= 0).sum(axis=1) >= 2
+        span = np.nanmax(ys[held], axis=1) - np.nanmin(ys[held], axis=1) if held.any() else [0.0]
+        out.append(round(float(np.max(span)), 4))
+    return out
