@@ -1,9 +1,11 @@
-"""Retarget benchmark: IK frames/s per core, IK iterations per frame, replay steps/s vs bare env.
+"""Retarget benchmark: stage seconds per second of music, IK frames/s, replay steps/s vs bare env.
 
 Runs fetch + align (the MIDI-only planner's demonstrations) and then the retarget stage on
 robopianist's two bundled songs and prints, per song, the
 corrected expert's and the nominal's replay metrics, the IK error, and the speeds, plus the bare
-RoboPianist env's steps/s on the same song (zero actions) as the ratio's reference.
+RoboPianist env's steps/s on the same song (zero actions) as the ratio's reference. The stage's
+own speed is given as seconds of stage time per second of music (<= 1: real time on one core)
+and as episode steps per stage second against the bare env's step rate.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_retarget.py [--passes N] [--clip S]
 """
@@ -26,6 +28,7 @@ import numpy as np  # noqa: E402
 from pandora_data.manifest import Song  # noqa: E402
 from pandora_data.robot.env import make_env  # noqa: E402
 from pandora_data.runner import StageContext, run_songs  # noqa: E402
+from pandora_data.schema import CONTROL_TIMESTEP_S  # noqa: E402
 from pandora_data.stages import retarget  # noqa: E402
 from pandora_data.workdir import SongDir  # noqa: E402
 
@@ -76,9 +79,14 @@ def main() -> None:
             rep = retarget.run(ctx)
             wall = time.perf_counter() - t0
             bare = _bare_env_rate(aligned)
+            out[name] = {**rep, "stage_s": wall, "bare_env_steps_per_s": bare}
             tm = rep["timings"]
-            out[name] = rep
-            print(f"{name}: {rep['frames']} frames, stage {wall:.1f} s")
+            music_s = rep["frames"] * CONTROL_TIMESTEP_S
+            print(f"{name}: {rep['frames']} frames ({music_s:.1f} s of music), stage {wall:.1f} s"
+                  f" = {wall / music_s:.2f} s per s of music ({music_s / wall:.2f}x real time); "
+                  f"{rep['frames'] / wall:.1f} episode steps per stage s vs bare env {bare:.0f} "
+                  f"steps/s (ratio {rep['frames'] / wall / bare:.3f})")
+            print(f"  timings {json.dumps(rep['timings'])}")
             print(f"  expert  replay {json.dumps(rep['replay'])}")
             print(f"  nominal replay {json.dumps(rep['nominal_replay'])}")
             print(f"  IK error mm {rep['ik_error_mm']}, iterations/frame "
@@ -95,7 +103,9 @@ def main() -> None:
             print(f"  IK {tm['ik_frames_per_s']} frames/s/core (goal >= 1000); replay "
                   f"{tm['replay_steps_per_s']} steps/s vs bare env {bare:.0f} steps/s "
                   f"(ratio {tm['replay_steps_per_s'] / bare:.2f})")
-    print(json.dumps({k: {"replay": v["replay"], "nominal_replay": v["nominal_replay"]}
+    print(json.dumps({k: {"replay": v["replay"], "nominal_replay": v["nominal_replay"],
+                          "stage_s_per_music_s": round(v["stage_s"] / (v["frames"]
+                                                                       * CONTROL_TIMESTEP_S), 3)}
                       for k, v in out.items()}))
 
 

@@ -77,32 +77,46 @@ def onset_f1(key_states: np.ndarray, goals: np.ndarray,
         ``{"precision", "recall", "f1", "tp", "fp", "fn", "n_goal"}``. With no goal onsets and
         no key-downs all three scores are 1.0; silence against any goal onset scores recall 0.
     """
-    pred, true = _keys(key_states), _keys(goals)
-    if len(pred) != len(true):
-        raise ValueError(f"key_states has {len(pred)} steps, goals {len(true)}")
-    goal_on, key_on = _onsets(true), _onsets(pred)
-    tp = 0
-    used = np.zeros(len(key_on), dtype=bool)
-    for key in np.unique(goal_on[:, 1]) if len(goal_on) else []:
-        g_steps = goal_on[goal_on[:, 1] == key, 0]
-        k_idx = np.nonzero(key_on[:, 1] == key)[0]
-        # Greedy in time order: each goal onset takes the earliest unused key-down in reach;
-        # both lists are sorted, so this is the maximum matching for interval tolerances.
-        j = 0
-        for s in g_steps:
-            while j < len(k_idx) and key_on[k_idx[j], 0] < s - tolerance_steps:
-                j += 1
-            if j < len(k_idx) and key_on[k_idx[j], 0] <= s + tolerance_steps:
-                used[k_idx[j]] = True
-                tp += 1
-                j += 1
-    fp = int(len(key_on) - used.sum())
-    fn = int(len(goal_on) - tp)
+    missed, wrong, n_goal = onset_errors(key_states, goals, tolerance_steps)
+    tp = n_goal - len(missed)
+    fp, fn = len(wrong), len(missed)
     precision = tp / (tp + fp) if tp + fp else 1.0
     recall = tp / (tp + fn) if tp + fn else 1.0
     f1 = 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) else 1.0
     return {"precision": float(precision), "recall": float(recall), "f1": float(f1),
-            "tp": int(tp), "fp": fp, "fn": fn, "n_goal": int(len(goal_on))}
+            "tp": int(tp), "fp": fp, "fn": fn, "n_goal": int(n_goal)}
+
+
+def onset_errors(key_states: np.ndarray, goals: np.ndarray,
+                 tolerance_steps: int = ONSET_TOLERANCE_STEPS
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The matching behind :func:`onset_f1`: which goal onsets were missed, which key-downs wrong.
+
+    Returns:
+        (missed goal onsets (n, 2) [step, key], wrong key-down onsets (m, 2) [step, key], the
+        number of goal onsets).
+    """
+    pred, true = _keys(key_states), _keys(goals)
+    if len(pred) != len(true):
+        raise ValueError(f"key_states has {len(pred)} steps, goals {len(true)}")
+    goal_on, key_on = _onsets(true), _onsets(pred)
+    hit = np.zeros(len(goal_on), dtype=bool)
+    used = np.zeros(len(key_on), dtype=bool)
+    for key in np.unique(goal_on[:, 1]) if len(goal_on) else []:
+        g_idx = np.nonzero(goal_on[:, 1] == key)[0]
+        k_idx = np.nonzero(key_on[:, 1] == key)[0]
+        # Greedy in time order: each goal onset takes the earliest unused key-down in reach;
+        # both lists are sorted, so this is the maximum matching for interval tolerances.
+        j = 0
+        for gi in g_idx:
+            s = goal_on[gi, 0]
+            while j < len(k_idx) and key_on[k_idx[j], 0] < s - tolerance_steps:
+                j += 1
+            if j < len(k_idx) and key_on[k_idx[j], 0] <= s + tolerance_steps:
+                used[k_idx[j]] = True
+                hit[gi] = True
+                j += 1
+    return goal_on[~hit], key_on[~used], int(len(goal_on))
 
 
 def coverage(key_states: np.ndarray, goals: np.ndarray) -> float:

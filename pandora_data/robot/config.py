@@ -40,6 +40,9 @@ class RetargetConfig:
         lead_steps: a press is commanded this many control steps before its goal onset (steps).
         hold_steps: a press is held this many control steps past its goal release (steps): a key
             commanded up at step t is already up after step t.
+        lead_depth_m: depth below the key top of a press's led steps, before its goal onset (m; < 0 above):
+            a key is sounded only near the bottom of its travel, so a finger this deep is on its
+            key without sounding it early. None: the press depth.
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
@@ -53,6 +56,9 @@ class RetargetConfig:
             nocturne 0.839 at 0.3, 0.865 at 0.8.
         lookahead: before each press, play the next steps on a copy of the physics with a few
             corrections and keep the best.
+        relook_all: every pass's lookahead decides at every step (else a pass after the first
+            decides only where the pass before missed or sounded a wrong onset).
+        patience: stop the passes once this many in a row did not beat the best (count).
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -62,6 +68,7 @@ class RetargetConfig:
     hand_scale: float = 1.0
     lead_steps: int = 1
     hold_steps: int = -1
+    lead_depth_m: float | None = None
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
@@ -71,6 +78,8 @@ class RetargetConfig:
     joint_kp: float = 0.3
     wrist_kp: float = 0.8
     lookahead: bool = True
+    relook_all: bool = False
+    patience: int = 2
 
     def __post_init__(self) -> None:
         checks = {
@@ -78,9 +87,11 @@ class RetargetConfig:
             "clearance_m": 0.0 <= self.clearance_m <= 0.1,
             "correction_passes": 0 <= self.correction_passes <= 50,
             "ilc_gain": 0.0 <= self.ilc_gain <= 2.0,
+            "patience": self.patience >= 1,
             "hand_scale": 0.5 <= self.hand_scale <= 2.0,
             "lead_steps": 0 <= self.lead_steps <= 5,
             "hold_steps": -5 <= self.hold_steps <= 5,
+            "lead_depth_m": self.lead_depth_m is None or -0.03 <= self.lead_depth_m <= 0.03,
             "min_hand_gap_m": 0.0 <= self.min_hand_gap_m <= 0.5,
             "hover_weight": 0.0 <= self.hover_weight <= 10.0,
             "transport_speed": self.transport_speed >= 0.0,
@@ -111,7 +122,7 @@ class RetargetConfig:
             if name not in fields:
                 raise PandoraError(f"unknown option {key!r}; retarget options are: "
                                    + ", ".join(_PREFIX + n for n in fields))
-            kw[name] = _cast(key, value, type(getattr(cls, name)))
+            kw[name] = _cast(key, value, _KINDS.get(name) or type(getattr(cls, name)))
         return cls(**kw)
 
     def params(self) -> dict[str, Any]:
@@ -119,7 +130,12 @@ class RetargetConfig:
         return dataclasses.asdict(self)
 
 
+_KINDS = {"lead_depth_m": float}  # options whose default (None) does not tell their type
+
+
 def _cast(key: str, value: Any, kind: type) -> Any:
+    if value is None or (isinstance(value, str) and value.strip().lower() == "none"):
+        return None
     try:
         if kind is bool:
             if isinstance(value, str):

@@ -19,7 +19,7 @@ from pandora_data.robot.schedule import press_starts, step_before
 
 _GATE_LIFT_M = 0.03
 # Rollout length: a press led two steps ahead, its onset and the tolerance after it.
-_LOOKAHEAD_STEPS = 5
+LOOKAHEAD_STEPS = 5
 _DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
 _LOOK_DEEPER_M = 0.005
 _LOOKAHEAD_ROUNDS = 2
@@ -79,14 +79,16 @@ class ClosedLoopExpert:
     (``tracking_error``), from which the next pass learns a feed-forward (``feedforward``).
 
     With ``retarget.lookahead`` on, the step before each press it also plays the next
-    ``_LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
+    ``LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
     with each of a few corrections of the pressing fingers (press deeper, aim off by the
     lateral error the plain rollout showed, press one step earlier, do not wait above a key)
     and keeps the one whose rollout plays the most onsets with the fewest wrong ones.
     """
 
     def __init__(self, ik, targets, led, goal, q_plan, cmap, cfg, plan_actions,
-                 clear=None, arm=None, feedforward=None):
+                 clear=None, arm=None, feedforward=None, memo: dict | None = None,
+                 corrections: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 decide_at: np.ndarray | None = None):
         from pandora_data.robot.action import _action_map
 
         self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
@@ -95,6 +97,9 @@ class ClosedLoopExpert:
         self.plan = np.asarray(plan_actions, dtype=np.float64)
         self.mat, self.lo, self.hi = _action_map(ik.scene)
         self.cmap = cmap
+        # Answers that depend on the plan only (online IK re-solves, forearm MPC laws), shared
+        # by the rollouts and by every pass over the same plan.
+        self.memo = {} if memo is None else memo
         n = len(targets)
         self.want = q_plan @ self.mat.T
         # Per hand actuator, the gain on its last tracking error: the wrist's own (see
@@ -120,9 +125,15 @@ class ClosedLoopExpert:
             # RoboPianist resets the hands to q = 0, at rest.
             "arm": np.zeros((2, len(FOREARM_ACTIONS))) if arm else None,
         }
-        self.mod_z = np.zeros((n, schema.NUM_FINGERS))  # chosen corrections (m)
-        self.mod_y = np.zeros((n, schema.NUM_FINGERS))
-        self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
+        # The lookahead's chosen corrections (m, m, gate off), or a pass before's where given.
+        if corrections is None:
+            self.mod_z = np.zeros((n, schema.NUM_FINGERS))
+            self.mod_y = np.zeros((n, schema.NUM_FINGERS))
+            self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
+        else:
+            self.mod_z, self.mod_y, self.nogate = (np.array(c) for c in corrections)
+        # Steps at which the lookahead decides (None: every step).
+        self.decide_at = decide_at
         self.lookahead = cfg.lookahead
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
@@ -135,40 +146,68 @@ class ClosedLoopExpert:
             self.view = MjView(env)
             self.sim = MjView(env, copy=True) if self.lookahead else None
         if self.sim is not None and k + 1 < len(self.led):
-            self._decide(k)
+            if self.decide_at is None or self.decide_at[k]:
+                self._decide(k)
         return self._act(k, a)
 
     def observe(self, k: int, env) -> None:
         del env
         self._observe(k, self.view, record=True)
 
+    @property
+    def corrections(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lookahead's chosen corrections of this pass: (dz, dy (T, 10) m, gate off (T, 10))."""
+        return self.mod_z, self.mod_y, self.nogate
+
     def _act(self, k: int, a: np.ndarray) -> np.ndarray:
         st = self.state
         a = np.array(a, dtype=np.float64)
         a[:schema.ACTION_DIM - 1] += st["joint_corr"] + self.feedforward[k]
         if self.arm_terms is not None and st["arm"] is not None:
-            from pandora_data.robot.servo import mpc_command
-
-            end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
             for i in range(len(FOREARM_ACTIONS)):
                 h, j = divmod(i, 2)
-                a[FOREARM_ACTIONS[i]] = mpc_command(
-                    self.servos[h][j], self.arm_terms[0, k:end, i], self.arm_terms[1, k:end, i],
-                    self.arm_terms[2, k:end, i], float(self.arm_lo[h, j]),
-                    float(self.arm_hi[h, j]), *st["arm"][:, i])
+                c0, gain = self._mpc_law(k, i)
+                a[FOREARM_ACTIONS[i]] = np.clip(c0 + gain @ st["arm"][:, i],
+                                                self.arm_lo[h, j], self.arm_hi[h, j])
         lift = np.where(self.nogate[k] & (st["lift"] == _GATE_LIFT_M), 0.0, st["lift"])
         dz = lift - st["deep"] + self.mod_z[k]
         dy = st["shift"] + self.mod_y[k]
         if dz.any() or dy.any():
+            a[:schema.ACTION_DIM - 1] += self._resolve(k, dz, dy)
+            self.resolves += 1
+        a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
+        return a
+
+    def _mpc_law(self, k: int, i: int) -> tuple[float, np.ndarray]:
+        """Forearm action i's MPC law at step k (:func:`~pandora_data.robot.servo.mpc_law`)."""
+        key = ("mpc", k, i)
+        law = self.memo.get(key)
+        if law is None:
+            from pandora_data.robot.servo import mpc_law
+
+            h, j = divmod(i, 2)
+            end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
+            law = mpc_law(self.servos[h][j], *(self.arm_terms[t, k:end, i] for t in range(3)))
+            self.memo[key] = law
+        return law
+
+    def _resolve(self, k: int, dz: np.ndarray, dy: np.ndarray) -> np.ndarray:
+        """Action change of step k's IK with its targets moved by dz (up) and dy (m).
+
+        The IK starts from the plan's pose of the step, so the same request always has the
+        same answer: it is solved once (rollouts and later passes ask again).
+        """
+        key = (k, dz.tobytes(), dy.tobytes())
+        out = self.memo.get(key)
+        if out is None:
             tg = self.targets[k].copy()
             tg[:, 2] += dz
             tg[:, 1] += dy
             self.ik.reset(self.q_plan[k])
             q, _ = self.ik.solve(tg, clear=None if self.clear is None else self.clear[k])
-            a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
-            self.resolves += 1
-        a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
-        return a
+            out = self.mat @ (q - self.q_plan[k])
+            self.memo[key] = out
+        return out
 
     def _observe(self, k: int, view, record: bool) -> None:
         from pandora_data.piano import geometry
@@ -239,7 +278,7 @@ class ClosedLoopExpert:
         sim = self.sim
         sim.load()
         n = len(self.goal)
-        end = min(k + _LOOKAHEAD_STEPS, n)
+        end = min(k + LOOKAHEAD_STEPS, n)
         before = sim.activation()
         played = []
         touched: dict[tuple[int, int], set[int]] = {}
@@ -267,7 +306,7 @@ class ClosedLoopExpert:
         wrong = [(ps, pk) for ps, pk in played
                  if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
         culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
-        tips += [tips[-1]] * (_LOOKAHEAD_STEPS - len(tips))
+        tips += [tips[-1]] * (LOOKAHEAD_STEPS - len(tips))
         return hits - len(wrong), tips, culprits, hits == goals and not wrong
 
     def _decide(self, k: int) -> None:
@@ -295,7 +334,7 @@ class ClosedLoopExpert:
         # let go: its onset has been scored already).
         lift = np.array(sorted(culprits - starting), dtype=np.int64)
         if len(lift):
-            span = slice(k, min(k + _LOOKAHEAD_STEPS - 1, len(self.led)))
+            span = slice(k, min(k + LOOKAHEAD_STEPS - 1, len(self.led)))
 
             def lift_off(span=span, lift=lift):
                 self.mod_z[span, lift] += _LOOK_LIFT_M

@@ -72,6 +72,16 @@ def lead_schedule(key_of_finger: np.ndarray, lead: int, hold: int | None = None)
     return out
 
 
+def led_steps(kof: np.ndarray, led: np.ndarray, lead: int) -> np.ndarray:
+    """(T, 10) bool: the steps a press is commanded before its goal onset (the lead)."""
+    ahead = np.zeros(led.shape, dtype=bool)
+    later = kof.copy()
+    for _ in range(lead):
+        later = step_after(later)
+        ahead |= (led >= 0) & (led != kof) & (later == led)
+    return ahead
+
+
 def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robot targets for the corrected expert: led press schedule, releases, approaches.
@@ -92,8 +102,12 @@ def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
     targets = robot_targets(fingertips, led, press_depth_m=cfg.press_depth_m,
                             clearance_m=cfg.clearance_m, hand_scale=cfg.hand_scale)
     hover = led < 0
-    # A re-struck key: in the one-step gap lift just off the key instead of flying to hover.
     g = geometry()
+    if cfg.lead_depth_m is not None:  # the led steps only reach into the key, not to the bottom
+        ahead = led_steps(kof, led, base)
+        keys = led[ahead]
+        targets[ahead, 2] = g.top_z[keys] - min(cfg.lead_depth_m, cfg.press_depth_m)
+    # A re-struck key: in the one-step gap lift just off the key instead of flying to hover.
     prev, nxt = step_before(led), step_after(led)
     gap = hover & (prev >= 0) & (prev == nxt)
     for t, f in np.argwhere(gap):

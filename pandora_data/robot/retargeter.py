@@ -252,35 +252,77 @@ def pass_score(metrics: dict) -> tuple[float, float]:
 
 def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
             log: Callable[[str], None] = print) -> Corrected:
-    """Closed-loop passes with learnt feed-forward; the best by :func:`pass_score` is kept."""
+    """Closed-loop passes with learnt feed-forward; the best by :func:`pass_score` is kept.
+
+    The first pass's lookahead decides at every step. A later pass keeps the corrections the
+    pass before chose and decides again only where that pass missed an onset or sounded a wrong
+    one (``retarget.relook_all`` decides everywhere again); where it played its notes, more
+    rollouts would only re-choose what already worked. The passes stop early once
+    ``retarget.patience`` passes in a row did not beat the best.
+    """
     from pandora_data.robot.expert import ClosedLoopExpert, ContactMap
     from pandora_data.robot.ilc import learn_feedforward
 
     cfg = rt.cfg
     cmap = ContactMap(rt.env)
     feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
+    memo: dict = {}  # the plan's online IK answers and MPC laws, for every pass
     best: Corrected | None = None
     history: list[dict] = []
+    corrections = decide_at = None
+    stale = 0
     for p in range(cfg.correction_passes + 1):
         expert = ClosedLoopExpert(rt.ik, plan.targets, plan.led, goal, plan.ik.qpos, cmap, cfg,
-                                  plan.actions, plan.clear, plan.arm, feedforward=feedforward)
+                                  plan.actions, plan.clear, plan.arm, feedforward=feedforward,
+                                  memo=memo, corrections=corrections, decide_at=decide_at)
         t0 = time.perf_counter()
         rep = rt.replay(plan.actions, controller=expert)
         rt.timings.online_s += time.perf_counter() - t0
         m = rep.metrics
         history.append({**prf(m), "missed": int(m["onsets_missed"]),
                         "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
-                        "gated": expert.gated, "lookahead_corrections": expert.chosen})
+                        "gated": expert.gated, "lookahead_corrections": expert.chosen,
+                        "seconds": round(time.perf_counter() - t0, 2)})
         log(f"retarget pass {p}: onset F1 {m['onset_f1']:.3f}, F1 {m['f1']:.3f}, "
             f"coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, wrong {m['onsets_wrong']}")
         if best is None or pass_score(m) > pass_score(best.replay.metrics):
             best = Corrected(rep.actions, rep, p)
-        if m["onset_f1"] >= 1.0 and m["coverage"] >= 1.0:
+            stale = 0
+        else:
+            stale += 1
+        if (m["onset_f1"] >= 1.0 and m["coverage"] >= 1.0) or stale >= cfg.patience:
             break
         feedforward = learn_feedforward(feedforward, expert.tracking_error, plan.led, plan.guided,
                                         cfg.ilc_gain)
+        if not cfg.relook_all:
+            decide_at, keep = _trouble(rep.key_states, goal)
+            corrections = tuple(np.where(keep[:, None], c, 0 * c) for c in expert.corrections)
     best.history = history
     return best
+
+
+def _trouble(key_states: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the next pass's lookahead decides, and where it keeps this pass's corrections.
+
+    Returns:
+        ((T,) bool: steps whose rollout window holds a missed or wrong onset of this pass,
+        (T,) bool: the steps outside every such window).
+    """
+    from pandora_data.metrics import onset_errors
+    from pandora_data.robot.expert import LOOKAHEAD_STEPS
+
+    missed, wrong, _ = onset_errors(key_states, goal)
+    n = len(key_states)
+    bad = np.zeros(n, dtype=bool)
+    bad[np.concatenate([missed[:, 0], wrong[:, 0]]).astype(np.int64)] = True
+    decide = np.zeros(n, dtype=bool)
+    for t in np.nonzero(bad)[0]:
+        decide[max(t - LOOKAHEAD_STEPS, 0):t] = True  # rollouts from these steps reach t
+    window = decide.copy()
+    window[1:] |= decide[:-1]
+    for d in range(1, LOOKAHEAD_STEPS):
+        window[d:] |= decide[:-d]
+    return decide, ~window
 
 
 def prf(m: dict) -> dict[str, float]:

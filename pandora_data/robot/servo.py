@@ -223,18 +223,33 @@ def mpc_command(model: ServoModel, target: np.ndarray, weight: np.ndarray,
     Returns:
         the command for the coming step.
     """
+    c0, gain = mpc_law(model, target, weight, vel_weight)
+    return float(np.clip(c0 + gain[0] * x0 + gain[1] * v0, lo, hi))
+
+
+def mpc_law(model: ServoModel, target: np.ndarray, weight: np.ndarray,
+            vel_weight: np.ndarray) -> tuple[float, np.ndarray]:
+    """:func:`mpc_command`'s first command as an affine law of the measured state.
+
+    The least-squares solution is linear in the right-hand side, which is affine in (x0, v0):
+    ``u0 = c0 + gain @ (x0, v0)`` (before clipping). The law depends on the plan's terms only, so
+    a controller that meets the same step again (the expert's lookahead rollouts, the next pass)
+    evaluates it with one dot product.
+
+    Returns:
+        (c0 (m), gain (2,): per m of position and per m/s of velocity).
+    """
     h = len(target)
     g_x, g_v, fx, fv, diff = _mpc_matrices(model, h)
-    free_x = fx @ np.array([x0, v0])
-    free_v = fv @ np.array([x0, v0])
     sw = np.sqrt(weight)
     swv = np.sqrt(vel_weight) * model.dt
     a = np.vstack([sw[:, None] * g_x, swv[:, None] * g_v, np.sqrt(_REG) * np.eye(h),
                    np.sqrt(_SMOOTH) * diff])
-    b = np.concatenate([sw * (target - free_x), -swv * free_v, np.sqrt(_REG) * target,
-                        np.zeros(h - 1)])
-    u, *_ = np.linalg.lstsq(a, b, rcond=None)
-    return float(np.clip(u[0], lo, hi))
+    row = np.linalg.pinv(a)[0]
+    p_x, p_v, p_r = row[:h], row[h:2 * h], row[2 * h:3 * h]
+    c0 = float(p_x @ (sw * target) + np.sqrt(_REG) * (p_r @ target))
+    gain = -(p_x * sw) @ fx - (p_v * swv) @ fv
+    return c0, gain
 
 
 @functools.lru_cache(maxsize=64)

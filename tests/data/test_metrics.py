@@ -82,3 +82,21 @@ def test_onset_f1_cases():
     assert onset_f1(np.zeros((5, 88)), np.zeros((5, 89)))["f1"] == 1.0
     with pytest.raises(ValueError):
         onset_f1(np.zeros((5, 88)), np.zeros((6, 89)))
+
+
+def test_coverage_counts_goal_on_steps_with_the_key_down():
+    from pandora_data.metrics import coverage
+
+    goal = np.zeros((10, 89))
+    goal[2:8, 40] = 1  # a 6-step note
+    goal[4:6, 41] = 1  # a 2-step note
+    keys = np.zeros((10, 88), dtype=bool)
+    keys[2:7, 40] = True  # let go one step early: 5 of 6
+    keys[0:2, 42] = True  # a wrong key does not count either way
+    assert coverage(keys, goal) == pytest.approx(5 / 8)
+    keys[4:6, 41] = True
+    keys[7, 40] = True
+    assert coverage(keys, goal) == 1.0
+    assert coverage(np.zeros((3, 88)), np.zeros((3, 89))) == 1.0  # no goal: nothing to hold
+    with pytest.raises(ValueError):
+        coverage(keys[:5], goal)

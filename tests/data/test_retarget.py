@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pretty_midi
 import pytest
@@ -192,3 +194,62 @@ def test_learn_feedforward_learns_only_where_the_hand_plays():
     assert not ff[:, FOREARM_ACTIONS].any()  # the forearms are the MPC's
     again = learn_feedforward(ff, -err, led, guided, 0.5)  # errors accumulate (and cancel)
     assert not again.any()
+
+
+def test_lead_schedule_leads_the_press_and_keeps_the_release():
+    """A key commanded up at step t is already up after it: a press led by a step must not be
+    released a step early too (twinkle lost 25 of 34 notes' last step that way)."""
+    from pandora_data.robot.plan import lead_schedule
+
+    kof = np.full((12, 10), -1)
+    kof[3:7, 1] = 40  # a note on steps 3-6 ...
+    kof[8:10, 1] = 40  # ... re-struck after the goal's one-step gap
+    kof[4:9, 6] = 20  # another finger's held note
+    out = lead_schedule(kof, lead=1, hold=0)
+    assert (np.nonzero(out[:, 6] == 20)[0] == np.arange(3, 9)).all()  # led onset, same release
+    # The re-strike keeps a one-step gap before its led press, where the finger lifts.
+    assert out[2:6, 1].tolist() == [40] * 4 and out[6, 1] == -1 and out[7:10, 1].tolist() == [40] * 3
+    held = lead_schedule(kof, lead=0, hold=1)
+    assert (np.nonzero(held[:, 6] == 20)[0] == np.arange(4, 10)).all()  # held one step past
+    # The old behaviour (the whole press shifted) is hold = -lead.
+    shifted = np.full_like(kof, -1)
+    shifted[:-1] = kof[1:]
+    assert (lead_schedule(kof, lead=1) == shifted).all()
+
+
+def test_retarget_config_parses_validates_and_has_one_home_for_defaults():
+    from pandora_data.robot.config import RetargetConfig
+    from pandora_data.robot.ik import IKOptions
+
+    cfg = RetargetConfig.from_options({"retarget.press_depth_m": "0.009", "retarget.lookahead":
+                                       "off", "retarget.correction_passes": 2.0, "other.x": 1})
+    assert (cfg.press_depth_m, cfg.lookahead, cfg.correction_passes) == (0.009, False, 2)
+    assert RetargetConfig.from_options({"retarget.lead_depth_m": "none"}).lead_depth_m is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.press_depth_m = 0.02
+    for bad in ({"retarget.press_deph_m": 0.01}, {"retarget.press_depth_m": "deep"},
+                {"retarget.press_depth_m": 0.5}, {"retarget.correction_passes": 1.5}):
+        with pytest.raises(PandoraError, match="retarget"):
+            RetargetConfig.from_options(bad)
+    assert cfg.params()["press_depth_m"] == 0.009
+    # One home: the IK's defaults are the config's.
+    base = RetargetConfig()
+    assert IKOptions().clearance_m == base.clearance_m
+    assert IKOptions().min_hand_gap_m == base.min_hand_gap_m
+
+
+def test_later_passes_decide_again_only_around_missed_and_wrong_onsets():
+    from pandora_data.robot.expert import LOOKAHEAD_STEPS
+    from pandora_data.robot.retargeter import _trouble
+
+    n = 40
+    goal = np.zeros((n, 89))
+    goal[10:14, 40] = 1  # played
+    goal[25:28, 50] = 1  # missed
+    keys = np.zeros((n, 88), dtype=bool)
+    keys[10:14, 40] = True
+    keys[33:35, 60] = True  # a wrong key
+    decide, keep = _trouble(keys, goal)
+    assert decide[25 - LOOKAHEAD_STEPS:25].all() and decide[33 - LOOKAHEAD_STEPS:33].all()
+    assert not decide[:25 - LOOKAHEAD_STEPS].any() and not decide[25:33 - LOOKAHEAD_STEPS].any()
+    assert keep[:25 - LOOKAHEAD_STEPS].all() and not keep[25 - LOOKAHEAD_STEPS:30].any()
