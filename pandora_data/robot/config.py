@@ -40,9 +40,12 @@ class RetargetConfig:
         lead_steps: a press is commanded this many control steps before its goal onset (steps).
         hold_steps: a press is held this many control steps past its goal release (steps): a key
             commanded up at step t is already up after step t.
-        lead_depth_m: depth below the key top of a press's led steps, before its goal onset (m; < 0 above):
+        lead_depth_m: depth below the key top of a press's led steps, before its goal onset
+            (m; < 0: above the top):
             a key is sounded only near the bottom of its travel, so a finger this deep is on its
             key without sounding it early. None: the press depth.
+        hold_near_m: a hold is extended by ``hold_steps`` only where the hand's next onset in
+            that time lies this close (y) to the held key (m); None: always.
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
@@ -69,6 +72,7 @@ class RetargetConfig:
     lead_steps: int = 1
     hold_steps: int = -1
     lead_depth_m: float | None = None
+    hold_near_m: float | None = None
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
@@ -92,6 +96,7 @@ class RetargetConfig:
             "lead_steps": 0 <= self.lead_steps <= 5,
             "hold_steps": -5 <= self.hold_steps <= 5,
             "lead_depth_m": self.lead_depth_m is None or -0.03 <= self.lead_depth_m <= 0.03,
+            "hold_near_m": self.hold_near_m is None or self.hold_near_m >= 0.0,
             "min_hand_gap_m": 0.0 <= self.min_hand_gap_m <= 0.5,
             "hover_weight": 0.0 <= self.hover_weight <= 10.0,
             "transport_speed": self.transport_speed >= 0.0,
@@ -130,7 +135,8 @@ class RetargetConfig:
         return dataclasses.asdict(self)
 
 
-_KINDS = {"lead_depth_m": float}  # options whose default (None) does not tell their type
+# Options whose default (None) does not tell their type.
+_KINDS = {"lead_depth_m": float, "hold_near_m": float}
 
 
 def _cast(key: str, value: Any, kind: type) -> Any:

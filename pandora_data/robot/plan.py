@@ -46,12 +46,15 @@ def press_end(kof: np.ndarray, t: int, f: int) -> int:
     return end
 
 
-def lead_schedule(key_of_finger: np.ndarray, lead: int, hold: int | None = None) -> np.ndarray:
+def lead_schedule(key_of_finger: np.ndarray, lead: int, hold: int | None = None,
+                  hold_near_m: float | None = None) -> np.ndarray:
     """Each finger's press schedule: presses start ``lead`` steps early and end ``hold`` steps
     after the goal's release (``None``: ``-lead``, the whole press shifted).
 
     A later press of the same finger wins where the two overlap; a re-struck key keeps a
-    one-step gap before its next strike (where the finger lifts just off the key).
+    one-step gap before its next strike (where the finger lifts just off the key). With
+    ``hold_near_m``, a hold is extended (``hold`` > 0) only while the hand's next onset in that
+    time lies within this distance (y) of the held key: a hand that must move on lets go.
     """
     hold = -lead if hold is None else hold
     if lead <= 0 and hold == 0:
@@ -59,11 +62,19 @@ def lead_schedule(key_of_finger: np.ndarray, lead: int, hold: int | None = None)
     n = len(key_of_finger)
     out = np.full_like(key_of_finger, -1)
     starts = press_starts(key_of_finger)
+    y = geometry().center[:, 1]
     for f in range(key_of_finger.shape[1]):
         col = key_of_finger[:, f]
+        hand = slice(f - f % schema.FINGERS_PER_HAND, f - f % schema.FINGERS_PER_HAND
+                     + schema.FINGERS_PER_HAND)
         runs = [(int(t), press_end(key_of_finger, int(t), f)) for t in np.nonzero(starts[:, f])[0]]
         for i, (s, e) in enumerate(runs):
             s2, e2 = max(s - lead, 0), min(e + hold, n)
+            if hold > 0 and hold_near_m is not None:
+                window = slice(max(e - lead, 0), min(e + hold + lead, n))
+                new = key_of_finger[window, hand][starts[window, hand]]
+                if len(new) and np.abs(y[new] - y[col[s]]).max() > hold_near_m:
+                    e2 = e
             if i + 1 < len(runs):
                 nxt = max(runs[i + 1][0] - lead, 0)
                 e2 = min(e2, nxt - 1 if col[runs[i + 1][0]] == col[s] else nxt)
@@ -98,7 +109,8 @@ def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
     from pandora_data.robot.ik import robot_targets
 
     base = cfg.lead_steps
-    led = release_for_jumps(lead_schedule(kof, base, cfg.hold_steps), cfg.transport_speed)
+    led = release_for_jumps(lead_schedule(kof, base, cfg.hold_steps, cfg.hold_near_m),
+                            cfg.transport_speed)
     targets = robot_targets(fingertips, led, press_depth_m=cfg.press_depth_m,
                             clearance_m=cfg.clearance_m, hand_scale=cfg.hand_scale)
     hover = led < 0
