@@ -1,17 +1,17 @@
 """The retarget stage's options, one frozen and validated dataclass (:class:`RetargetConfig`).
 
 Every knob of the retargeting (plan, IK, closed-loop expert, learning passes) has its default and
-unit here and nowhere else; :func:`RetargetConfig.from_options` reads the ``retarget.*`` options
-of a song (manifest or command line), and :meth:`RetargetConfig.params` is what the stage hashes.
+unit here and nowhere else. It is registered as the ``retarget`` stage config
+(:mod:`pandora_data.config`): ``retarget.<field>`` in a manifest's ``[songs.options]`` or on the
+command line (``--set retarget.press_depth_m=0.0097``) sets a field, and the built config is what
+the runner hashes as the stage's params.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any
 
-from pandora_data.errors import PandoraError
+from pandora_data.config import stage_config
 
 # The defaults with one home (the IK's :class:`~pandora_data.robot.ik.IKOptions` and the MIDI-only
 # planner use these too).
@@ -19,11 +19,8 @@ DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
 DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
 MIN_HAND_GAP_M = 0.155  # forearm-to-forearm y distance; the forearm meshes are ~15 cm wide
 
-_PREFIX = "retarget."
-_TRUE = ("1", "true", "yes", "on")
-_FALSE = ("0", "false", "no", "off")
 
-
+@stage_config("retarget")
 @dataclass(frozen=True)
 class RetargetConfig:
     """Options of the retarget stage (``retarget.<name>`` in a manifest or on the command line).
@@ -85,9 +82,9 @@ class RetargetConfig:
     relook_all: bool = False
     patience: int = 2
 
-    def __post_init__(self) -> None:
-        checks = {
-            "press_depth_m": 0.0 <= self.press_depth_m <= 0.03,
+    def validate(self) -> None:
+        """Raises ValueError naming the first option out of its range."""
+        checks = {            "press_depth_m": 0.0 <= self.press_depth_m <= 0.03,
             "clearance_m": 0.0 <= self.clearance_m <= 0.1,
             "correction_passes": 0 <= self.correction_passes <= 50,
             "ilc_gain": 0.0 <= self.ilc_gain <= 2.0,
@@ -107,54 +104,5 @@ class RetargetConfig:
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
-            k = bad[0]
-            raise PandoraError(f"option retarget.{k} = {getattr(self, k)!r} is out of range; "
-                               f"see RetargetConfig in pandora_data/robot/config.py")
-
-    @classmethod
-    def from_options(cls, options: dict[str, Any]) -> RetargetConfig:
-        """The config of a song's ``retarget.*`` options (strings from the CLI are parsed).
-
-        Raises:
-            PandoraError: an unknown ``retarget.*`` key or a value of the wrong type.
-        """
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        kw = {}
-        for key, value in options.items():
-            if not key.startswith(_PREFIX):
-                continue
-            name = key[len(_PREFIX):]
-            if name not in fields:
-                raise PandoraError(f"unknown option {key!r}; retarget options are: "
-                                   + ", ".join(_PREFIX + n for n in fields))
-            kw[name] = _cast(key, value, _KINDS.get(name) or type(getattr(cls, name)))
-        return cls(**kw)
-
-    def params(self) -> dict[str, Any]:
-        """The options as a plain dict (hashed by the runner as the stage's params)."""
-        return dataclasses.asdict(self)
-
-
-# Options whose default (None) does not tell their type.
-_KINDS = {"lead_depth_m": float, "hold_near_m": float}
-
-
-def _cast(key: str, value: Any, kind: type) -> Any:
-    if value is None or (isinstance(value, str) and value.strip().lower() == "none"):
-        return None
-    try:
-        if kind is bool:
-            if isinstance(value, str):
-                low = value.strip().lower()
-                if low not in _TRUE + _FALSE:
-                    raise ValueError(value)
-                return low in _TRUE
-            return bool(value)
-        if kind is int:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
-            return int(value)
-        return float(value)
-    except (TypeError, ValueError):
-        raise PandoraError(f"option {key} = {value!r} is not a {kind.__name__}; "
-                           "fix it in the manifest or on the command line") from None
+            raise ValueError(f"retarget.{bad[0]} = {getattr(self, bad[0])!r} is out of range; "
+                             "see RetargetConfig in pandora_data/robot/config.py")

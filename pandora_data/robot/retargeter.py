@@ -29,6 +29,7 @@ from pandora_data.robot.plan import APPROACH_STEPS, expert_targets, hand_over, i
 from pandora_data.robot.schedule import press_starts
 
 _DROP_CHECK_STEPS = 3  # nocturne: 16 presses dropped with 2 (onset F1 0.724), 10 with 3 (0.731)
+_ONSET_TIE = 0.01  # passes this close in note-onset F1 are ranked by per-step F1
 
 
 @dataclass
@@ -245,14 +246,26 @@ class Corrected:
     history: list[dict] = field(default_factory=list)
 
 
-def pass_score(metrics: dict) -> tuple[float, float]:
-    """How passes are ranked: note-onset F1, then RoboPianist's per-step F1."""
-    return (round(float(metrics["onset_f1"]), 4), float(metrics["f1"]))
+def better_pass(m: dict, best: dict, top_onset_f1: float) -> bool:
+    """Whether a pass with replay metrics ``m`` beats the kept one's (``best``).
+
+    Note-onset F1 first, but among passes within ``_ONSET_TIE`` of the best onset F1 of any pass
+    so far (``top_onset_f1``) the one that holds its notes better (RoboPianist's per-step F1)
+    wins, unless it sounds more wrong onsets: per-step F1 is the published figure, and a pass
+    must not buy it with stray notes.
+    """
+    if m["onset_f1"] < top_onset_f1 - _ONSET_TIE:
+        return False
+    if best["onset_f1"] < top_onset_f1 - _ONSET_TIE:
+        return True
+    if m["onsets_wrong"] > best["onsets_wrong"]:
+        return m["onset_f1"] > best["onset_f1"]
+    return (m["f1"], m["onset_f1"]) > (best["f1"], best["onset_f1"])
 
 
 def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
             log: Callable[[str], None] = print) -> Corrected:
-    """Closed-loop passes with learnt feed-forward; the best by :func:`pass_score` is kept.
+    """Closed-loop passes with learnt feed-forward; the best by :func:`better_pass` is kept.
 
     The first pass's lookahead decides at every step. A later pass keeps the corrections the
     pass before chose and decides again only where that pass missed an onset or sounded a wrong
@@ -270,7 +283,7 @@ def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
     best: Corrected | None = None
     history: list[dict] = []
     corrections = decide_at = None
-    stale = 0
+    stale, top = 0, 0.0
     for p in range(cfg.correction_passes + 1):
         expert = ClosedLoopExpert(rt.ik, plan.targets, plan.led, goal, plan.ik.qpos, cmap, cfg,
                                   plan.actions, plan.clear, plan.arm, feedforward=feedforward,
@@ -285,7 +298,8 @@ def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
                         "seconds": round(time.perf_counter() - t0, 2)})
         log(f"retarget pass {p}: onset F1 {m['onset_f1']:.3f}, F1 {m['f1']:.3f}, "
             f"coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, wrong {m['onsets_wrong']}")
-        if best is None or pass_score(m) > pass_score(best.replay.metrics):
+        top = max(top, m["onset_f1"])
+        if best is None or better_pass(m, best.replay.metrics, top):
             best = Corrected(rep.actions, rep, p)
             stale = 0
         else:

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from pandora_data import schema, tables
+from pandora_data.config import config_params
 from pandora_data.errors import StageError
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.runner import StageContext, StageSpec
@@ -69,11 +70,11 @@ def _inputs(ctx: StageContext) -> dict[str, Path | None]:
 
 def config(ctx: StageContext) -> RetargetConfig:
     """The song's :class:`~pandora_data.robot.config.RetargetConfig` (``retarget.*`` options)."""
-    return RetargetConfig.from_options(ctx.options)
+    return ctx.config(RetargetConfig)
 
 
 def _params(ctx: StageContext) -> dict[str, Any]:
-    return config(ctx).params()
+    return config_params(config(ctx))
 
 
 def _outputs(ctx: StageContext) -> list[Path]:

@@ -218,20 +218,22 @@ def test_lead_schedule_leads_the_press_and_keeps_the_release():
 
 
 def test_retarget_config_parses_validates_and_has_one_home_for_defaults():
+    from pandora_data.config import build_config, config_params
     from pandora_data.robot.config import RetargetConfig
     from pandora_data.robot.ik import IKOptions
 
-    cfg = RetargetConfig.from_options({"retarget.press_depth_m": "0.009", "retarget.lookahead":
-                                       "off", "retarget.correction_passes": 2.0, "other.x": 1})
+    cfg = build_config(RetargetConfig, {"retarget.press_depth_m": "0.009",
+                                        "retarget.lookahead": "off",
+                                        "retarget.correction_passes": 2.0, "other.x": 1})
     assert (cfg.press_depth_m, cfg.lookahead, cfg.correction_passes) == (0.009, False, 2)
-    assert RetargetConfig.from_options({"retarget.lead_depth_m": "none"}).lead_depth_m is None
+    assert build_config(RetargetConfig, {"retarget.lead_depth_m": "none"}).lead_depth_m is None
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.press_depth_m = 0.02
     for bad in ({"retarget.press_deph_m": 0.01}, {"retarget.press_depth_m": "deep"},
                 {"retarget.press_depth_m": 0.5}, {"retarget.correction_passes": 1.5}):
         with pytest.raises(PandoraError, match="retarget"):
-            RetargetConfig.from_options(bad)
-    assert cfg.params()["press_depth_m"] == 0.009
+            build_config(RetargetConfig, bad)
+    assert config_params(cfg)["press_depth_m"] == 0.009
     # One home: the IK's defaults are the config's.
     base = RetargetConfig()
     assert IKOptions().clearance_m == base.clearance_m
@@ -253,3 +255,17 @@ def test_later_passes_decide_again_only_around_missed_and_wrong_onsets():
     assert decide[25 - LOOKAHEAD_STEPS:25].all() and decide[33 - LOOKAHEAD_STEPS:33].all()
     assert not decide[:25 - LOOKAHEAD_STEPS].any() and not decide[25:33 - LOOKAHEAD_STEPS].any()
     assert keep[:25 - LOOKAHEAD_STEPS].all() and not keep[25 - LOOKAHEAD_STEPS:30].any()
+
+
+def test_the_kept_pass_holds_its_notes_without_losing_onsets_or_adding_wrong_ones():
+    from pandora_data.robot.retargeter import better_pass
+
+    def m(onset, f1, wrong=3):
+        return {"onset_f1": onset, "f1": f1, "onsets_wrong": wrong}
+
+    kept = m(0.90, 0.60)
+    assert better_pass(m(0.895, 0.70), kept, 0.90)  # a hair fewer onsets, notes held longer
+    assert not better_pass(m(0.87, 0.80), kept, 0.90)  # clearly fewer onsets
+    assert not better_pass(m(0.90, 0.70, wrong=5), kept, 0.90)  # held longer with stray notes
+    assert better_pass(m(0.93, 0.50), kept, 0.93)  # clearly more onsets
+    assert not better_pass(m(0.90, 0.59), kept, 0.90)
