@@ -7,7 +7,12 @@ RoboPianist env's steps/s on the same song (zero actions) as the ratio's referen
 own speed is given as seconds of stage time per second of music (<= 1: real time on one core)
 and as episode steps per stage second against the bare env's step rate.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_retarget.py [--passes N] [--clip S]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_retarget.py [--passes N]
+        [--workdir W --song S ...]
+
+``--workdir`` benchmarks songs of an existing work dir instead (e.g. a real clip built with
+``pandora-data build manifests/fixtures.toml``): their align outputs are copied to a scratch
+folder and only the retarget stage runs.
 """
 
 from __future__ import annotations
@@ -59,14 +64,33 @@ def _ik_rates(targets: np.ndarray, clear: np.ndarray, frames: int = 200) -> tupl
     return rates[0], rates[1]
 
 
+def _copy_aligned(workdir: Path, ids: list[str], tmp: Path) -> list[Song]:
+    """Copies the align outputs of songs ``ids`` of ``workdir`` into ``tmp``."""
+    import shutil
+
+    songs = []
+    for name in ids:
+        src, dst = SongDir.of(workdir, name), SongDir.of(tmp, name)
+        dst.root.mkdir(parents=True, exist_ok=True)
+        for path in (src.trajectory, src.aligned_midi):
+            shutil.copy2(path, dst.root / path.name)
+        songs.append(Song(id=name, midi=str(dst.aligned_midi)))
+    return songs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--passes", type=int, default=None, help="correction passes (default: the stage's)")
+    ap.add_argument("--workdir", type=Path, default=None, help="existing work dir with aligned songs")
+    ap.add_argument("--song", action="append", default=None, help="song id in --workdir (repeat)")
     args = ap.parse_args()
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        songs = [Song(id=name, midi=f"robopianist:rousseau/{name}.mid") for name in _SONGS]
-        run_songs(songs, tmp, ["fetch", "align"], show_progress=False)
+        if args.workdir is None:
+            songs = [Song(id=name, midi=f"robopianist:rousseau/{name}.mid") for name in _SONGS]
+            run_songs(songs, tmp, ["fetch", "align"], show_progress=False)
+        else:
+            songs = _copy_aligned(args.workdir, args.song or [], Path(tmp))
         for song in songs:
             name = song.id
             wd = SongDir.of(tmp, name)

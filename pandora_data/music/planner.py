@@ -488,94 +488,124 @@ def _shape(fixed: dict[int, float], rest_origin: float) -> tuple[np.ndarray, flo
 def synthesize(song: MidiSong, finger: np.ndarray, run: np.ndarray, n_steps: int,
                dt: float = CONTROL_TIMESTEP_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fingertip targets for a fingering: (fingertips (T,10,3), fingering (T,10), key (T,10))."""
-    g = geometry()
     keys = song.pitch - LOWEST_PITCH
-    press = g.press_points()[0]
-    zh = hover_z()
     tips = np.zeros((n_steps, NUM_FINGERS, 3))
     fingering = np.zeros((n_steps, NUM_FINGERS), dtype=np.float32)
     key_of = np.full((n_steps, NUM_FINGERS), -1, dtype=np.int64)
-    steps = np.arange(n_steps, dtype=np.float64)
     for hand in (RIGHT, LEFT):
         d = 1.0 if hand == RIGHT else -1.0  # u = d * y grows thumb -> little
         base_f = hand * FINGERS_PER_HAND
         sel = np.nonzero((finger >= base_f) & (finger < base_f + FINGERS_PER_HAND)
                          & (run[:, 1] > run[:, 0]))[0]
-        home = _RIGHT_HOME_KEY if hand == RIGHT else _LEFT_HOME_KEY
-        rest_origin = d * g.center[home, 1]
-        # Keyframes: one per distinct run start of this hand.
-        starts = np.unique(run[sel, 0]) if len(sel) else np.array([0])
-        shapes_u, shapes_x, t_from, t_to = [], [], [], []
-        prev_origin = rest_origin
-        for ki, s in enumerate(starts):
-            now = sel[(run[sel, 0] <= s) & (run[sel, 1] > s)]  # pressing at step s (incl. held)
-            fixed_u: dict[int, float] = {}
-            fixed_x: list[float] = []
-            for n in now[np.argsort(run[now, 0])]:  # newest press wins a shared finger
-                fixed_u[int(finger[n]) - base_f] = d * press[keys[n], 1]
-                fixed_x.append(press[keys[n], 0])
-            u, prev_origin = _shape(fixed_u, prev_origin)
-            x = np.full(FINGERS_PER_HAND, float(np.mean(fixed_x)) if fixed_x else press[home, 0])
-            x[THUMB] = THUMB_REST_X_M
-            for n in now:
-                x[int(finger[n]) - base_f] = press[keys[n], 0]
-            shapes_u.append(u)
-            shapes_x.append(x)
-            if ki + 1 < len(starts):
-                nxt = starts[ki + 1]
-                # Move once the fingers that do not carry over have released (or mid-way).
-                leaving = now[run[now, 1] <= nxt]
-                rel = float(run[leaving, 1].max() - 1) if len(leaving) else float(s)
-                t0 = float(np.clip(rel, s, nxt - 1))
-                t0 = min(t0, s + 0.5 * (nxt - s))
-                t_from.append(t0)
-                t_to.append(float(nxt))
-        hu = np.repeat(shapes_u[0][None], n_steps, axis=0)
-        hx = np.repeat(shapes_x[0][None], n_steps, axis=0)
-        for ki in range(len(t_from)):
-            a, b = t_from[ki], t_to[ki]
-            s = _min_jerk((steps - a) / max(b - a, 1e-9))[:, None]
-            m = steps >= a
-            hu[m] = ((1 - s) * shapes_u[ki] + s * shapes_u[ki + 1])[m]
-            hx[m] = ((1 - s) * shapes_x[ki] + s * shapes_x[ki + 1])[m]
-        # Per finger: press weights with cosine ramps that leave each gap's middle fully lifted.
+        hu, hx = _hand_path(keys, finger, run, sel, hand, n_steps)
         pinned = np.zeros((n_steps, FINGERS_PER_HAND), dtype=bool)
         for j in range(FINGERS_PER_HAND):
             f = base_f + j
             mine = sel[finger[sel] == f]
             mine = mine[np.argsort(run[mine, 0], kind="stable")]
-            w = np.zeros(n_steps)
-            z_free = zh + (_THUMB_LIFT_M if j == THUMB else 0.0)
-            tx, ty, tz = hx[:, j].copy(), d * hu[:, j], np.full(n_steps, z_free)
-            px, py, pz = tx.copy(), ty.copy(), tz.copy()
-            for q, n in enumerate(mine):
-                a, b = int(run[n, 0]), int(run[n, 1])
-                k = int(keys[n])
-                gap_before = a - (int(run[mine[q - 1], 1]) if q > 0 else -10 ** 6)
-                gap_after = (int(run[mine[q + 1], 0]) if q + 1 < len(mine) else 10 ** 6) - b
-                n_in = min(_RAMP_STEPS, (gap_before - 1) // 2)
-                n_out = min(_RAMP_STEPS, (gap_after - 1) // 2)
-                w[a:b] = 1.0
-                px[a:b], py[a:b], pz[a:b] = press[k, 0], press[k, 1], press[k, 2]
-                fingering[a:b, f] = 1.0
-                key_of[a:b, f] = k
-                for dd in range(1, n_in + 1):
-                    i = a - dd
-                    if 0 <= i < n_steps and w[i] < 1.0:
-                        w[i] = 0.5 * (1 + np.cos(np.pi * dd / (n_in + 1)))
-                        px[i], py[i], pz[i] = press[k]
-                for dd in range(n_out):
-                    i = b + dd
-                    if 0 <= i < n_steps:
-                        w[i] = 0.5 * (1 + np.cos(np.pi * (dd + 1) / (n_out + 1)))
-                        px[i], py[i], pz[i] = press[k]
-            tips[:, f, 0] = (1 - w) * tx + w * px
-            tips[:, f, 1] = (1 - w) * ty + w * py
-            tips[:, f, 2] = (1 - w) * tz + w * pz
-            pinned[:, j] = w >= 1.0
+            pinned[:, j] = _finger_track(keys, run, mine, j, d * hu[:, j], hx[:, j], f, tips,
+                                         fingering, key_of)
         sl = slice(base_f, base_f + FINGERS_PER_HAND)
         tips[:, sl, 1] = d * _order(d * tips[:, sl, 1], pinned)
     return tips.astype(np.float32), fingering, key_of
+
+
+def _hand_path(keys: np.ndarray, finger: np.ndarray, run: np.ndarray, sel: np.ndarray,
+               hand: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """A hand's finger positions per step between its keyframes (one per distinct run start).
+
+    Returns:
+        (u (T, 5): y along the hand (thumb -> little grows), x (T, 5)), in metres.
+    """
+    g = geometry()
+    press = g.press_points()[0]
+    d = 1.0 if hand == RIGHT else -1.0
+    base_f = hand * FINGERS_PER_HAND
+    home = _RIGHT_HOME_KEY if hand == RIGHT else _LEFT_HOME_KEY
+    prev_origin = d * g.center[home, 1]
+    starts = np.unique(run[sel, 0]) if len(sel) else np.array([0])
+    shapes_u, shapes_x, t_from, t_to = [], [], [], []
+    for ki, s in enumerate(starts):
+        now = sel[(run[sel, 0] <= s) & (run[sel, 1] > s)]  # pressing at step s (incl. held)
+        fixed_u: dict[int, float] = {}
+        fixed_x: list[float] = []
+        for n in now[np.argsort(run[now, 0])]:  # newest press wins a shared finger
+            fixed_u[int(finger[n]) - base_f] = d * press[keys[n], 1]
+            fixed_x.append(press[keys[n], 0])
+        u, prev_origin = _shape(fixed_u, prev_origin)
+        x = np.full(FINGERS_PER_HAND, float(np.mean(fixed_x)) if fixed_x else press[home, 0])
+        x[THUMB] = THUMB_REST_X_M
+        for n in now:
+            x[int(finger[n]) - base_f] = press[keys[n], 0]
+        shapes_u.append(u)
+        shapes_x.append(x)
+        if ki + 1 < len(starts):
+            nxt = starts[ki + 1]
+            # Move once the fingers that do not carry over have released (or mid-way).
+            leaving = now[run[now, 1] <= nxt]
+            rel = float(run[leaving, 1].max() - 1) if len(leaving) else float(s)
+            t0 = float(np.clip(rel, s, nxt - 1))
+            t0 = min(t0, s + 0.5 * (nxt - s))
+            t_from.append(t0)
+            t_to.append(float(nxt))
+    steps = np.arange(n_steps, dtype=np.float64)
+    hu = np.repeat(shapes_u[0][None], n_steps, axis=0)
+    hx = np.repeat(shapes_x[0][None], n_steps, axis=0)
+    for ki in range(len(t_from)):
+        a, b = t_from[ki], t_to[ki]
+        s = _min_jerk((steps - a) / max(b - a, 1e-9))[:, None]
+        m = steps >= a
+        hu[m] = ((1 - s) * shapes_u[ki] + s * shapes_u[ki + 1])[m]
+        hx[m] = ((1 - s) * shapes_x[ki] + s * shapes_x[ki + 1])[m]
+    return hu, hx
+
+
+def _finger_track(keys: np.ndarray, run: np.ndarray, mine: np.ndarray, j: int, ty: np.ndarray,
+                  tx: np.ndarray, f: int, tips: np.ndarray, fingering: np.ndarray,
+                  key_of: np.ndarray) -> np.ndarray:
+    """One finger's fingertip track: its hand-path position, blended onto each of its presses.
+
+    Press weights with cosine ramps that leave each gap's middle fully lifted. Writes finger f's
+    columns of ``tips``, ``fingering`` and ``key_of`` in place.
+
+    Args:
+        mine: indices of the notes finger f plays, in time order.
+        j: the finger's index in its hand (0 = thumb); ty, tx: its hand-path y and x (T,).
+
+    Returns:
+        (T,) bool, the steps the finger is fully on a key.
+    """
+    press = geometry().press_points()[0]
+    n_steps = len(ty)
+    w = np.zeros(n_steps)
+    z_free = hover_z() + (_THUMB_LIFT_M if j == THUMB else 0.0)
+    tx, ty, tz = tx.copy(), np.asarray(ty, dtype=np.float64), np.full(n_steps, z_free)
+    px, py, pz = tx.copy(), ty.copy(), tz.copy()
+    for q, n in enumerate(mine):
+        a, b = int(run[n, 0]), int(run[n, 1])
+        k = int(keys[n])
+        gap_before = a - (int(run[mine[q - 1], 1]) if q > 0 else -10 ** 6)
+        gap_after = (int(run[mine[q + 1], 0]) if q + 1 < len(mine) else 10 ** 6) - b
+        n_in = min(_RAMP_STEPS, (gap_before - 1) // 2)
+        n_out = min(_RAMP_STEPS, (gap_after - 1) // 2)
+        w[a:b] = 1.0
+        px[a:b], py[a:b], pz[a:b] = press[k, 0], press[k, 1], press[k, 2]
+        fingering[a:b, f] = 1.0
+        key_of[a:b, f] = k
+        for dd in range(1, n_in + 1):
+            i = a - dd
+            if 0 <= i < n_steps and w[i] < 1.0:
+                w[i] = 0.5 * (1 + np.cos(np.pi * dd / (n_in + 1)))
+                px[i], py[i], pz[i] = press[k]
+        for dd in range(n_out):
+            i = b + dd
+            if 0 <= i < n_steps:
+                w[i] = 0.5 * (1 + np.cos(np.pi * (dd + 1) / (n_out + 1)))
+                px[i], py[i], pz[i] = press[k]
+    tips[:, f, 0] = (1 - w) * tx + w * px
+    tips[:, f, 1] = (1 - w) * ty + w * py
+    tips[:, f, 2] = (1 - w) * tz + w * pz
+    return w >= 1.0
 
 
 def _fit(v: float, lo: float, hi: float) -> float:

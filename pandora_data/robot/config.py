@@ -46,6 +46,8 @@ class RetargetConfig:
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
+        jump_m: a hand's next onset this far (y, m) from a key it holds is a leap: the hold is
+            cut for the forearm's travel (``transport_speed``).
         drop_mm: a press whose IK error stays above this is dropped or handed over (mm).
         gate_mm: a finger this far (y) from its key when it should come down waits above (mm).
             Nocturne onset F1: 0.79-0.81 at 8 and 14 mm against 0.838 at 11.
@@ -73,6 +75,7 @@ class RetargetConfig:
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
+    jump_m: float = 0.06
     drop_mm: float = 8.0
     gate_mm: float = 11.0
     forearm_mpc: bool = True
@@ -98,6 +101,7 @@ class RetargetConfig:
             "hover_weight": 0.0 <= self.hover_weight <= 10.0,
             "transport_speed": self.transport_speed >= 0.0,
             "drop_mm": self.drop_mm >= 0.0,
+            "jump_m": self.jump_m >= 0.0,
             "gate_mm": self.gate_mm >= 0.0,
             "joint_kp": 0.0 <= self.joint_kp <= 5.0,
             "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,

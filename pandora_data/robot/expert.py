@@ -134,6 +134,12 @@ class ClosedLoopExpert:
             self.mod_z, self.mod_y, self.nogate = (np.array(c) for c in corrections)
         # Steps at which the lookahead decides (None: every step).
         self.decide_at = decide_at
+        # The last base rollout (its step, the corrections' version, per-step outcomes) and the
+        # physics at its end, for the next step's base rollout to continue (see _rollout).
+        self._window = None
+        self._shadow = None
+        self._version = 0
+        self.reused = 0
         self.lookahead = cfg.lookahead
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
@@ -145,6 +151,10 @@ class ClosedLoopExpert:
 
             self.view = MjView(env)
             self.sim = MjView(env, copy=True) if self.lookahead else None
+            if self.sim is not None:
+                import mujoco
+
+                self._shadow = mujoco.MjData(self.sim.model)
         if self.sim is not None and k + 1 < len(self.led):
             if self.decide_at is None or self.decide_at[k]:
                 self._decide(k)
@@ -264,8 +274,14 @@ class ClosedLoopExpert:
                 deep[f] = _ONLINE_DEEPER_M
         st["lift"], st["shift"], st["deep"] = lift, shift, deep
 
-    def _rollout(self, k: int) -> tuple[int, list[np.ndarray], set[int], bool]:
+    def _rollout(self, k: int, base: bool = False) -> tuple[int, list[np.ndarray], set[int], bool]:
         """Plays steps k.. on the physics copy.
+
+        With ``base`` (the uncorrected rollout of each step), the window is kept, and the next
+        step's base rollout reuses it where nothing changed in between: the physics is
+        deterministic (the copy steps exactly as the environment does), so when the real step
+        k went as its rollout predicted and no correction was chosen, the rollout from k + 1
+        equals that window's last steps plus one more step.
 
         Returns:
             (onsets hit minus wrong onsets, fingertips after each step k.., the fingers that
@@ -276,27 +292,54 @@ class ClosedLoopExpert:
         saved = copy.deepcopy(self.state)
         resolves = self.resolves
         sim = self.sim
-        sim.load()
-        n = len(self.goal)
-        end = min(k + LOOKAHEAD_STEPS, n)
-        before = sim.activation()
-        played = []
-        touched: dict[tuple[int, int], set[int]] = {}
-        tips = []
-        for s in range(k, end):
+        end = min(k + LOOKAHEAD_STEPS, len(self.goal))
+        steps = self._reuse(k) if base else None
+        if steps is None:
+            sim.load()
+            steps = []
+        for s in range(k + len(steps), end):
+            before = sim.activation()
             sim.step(self._act(s, self.plan[s]))
             self._observe(s, sim, record=False)
-            now = sim.activation()
-            new = np.nonzero(now & ~before)[0]
-            if len(new):
-                touches = self.cmap.touches(sim)
-                for key in new:
-                    played.append((s, int(key)))
-                    touched[(s, int(key))] = {f for kk, f in touches if kk == key}
-            before = now
-            tips.append(sim.tips())
+            new = np.nonzero(sim.activation() & ~before)[0]
+            touches = self.cmap.touches(sim) if len(new) else []
+            played = [(s, int(key), {f for kk, f in touches if kk == key}) for key in new]
+            snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state))
+            steps.append((played, sim.tips(), snap))
+        if base:
+            import mujoco
+
+            mujoco.mj_copyData(self._shadow, sim.model, sim.data)
+            self._window = (k, self._version, steps)
         self.state = saved
         self.resolves = resolves
+        return self._score(k, end, steps)
+
+    def _reuse(self, k: int) -> list | None:
+        """The last base window's steps from k on, with the copy at its end, if still valid."""
+        if self._window is None:
+            return None
+        start, version, steps = self._window
+        if start != k - 1 or version != self._version or len(steps) < 2:
+            return None
+        qpos, qvel, state = steps[0][2]
+        data = self.view.data
+        if not (np.array_equal(qpos, data.qpos) and np.array_equal(qvel, data.qvel)
+                and _same_state(state, self.state)):
+            return None
+        import copy
+
+        import mujoco
+
+        mujoco.mj_copyData(self.sim.data, self.sim.model, self._shadow)
+        self.state = copy.deepcopy(steps[-1][2][2])
+        self.reused += 1
+        return steps[1:]
+
+    def _score(self, k: int, end: int, steps: list) -> tuple[int, list[np.ndarray], set[int], bool]:
+        played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
+        touched = {(ps, pk): fs for step in steps for ps, pk, fs in step[0]}
+        tips = [step[1] for step in steps]
         tol = ONSET_TOLERANCE_STEPS
         hits = goals = 0
         for t, key in np.argwhere(self.goal_onsets[k + 1:max(end - tol, k + 1)]):
@@ -314,7 +357,7 @@ class ClosedLoopExpert:
         from pandora_data.piano import geometry
 
         g = geometry()
-        base, tips, culprits, perfect = self._rollout(k)
+        base, tips, culprits, perfect = self._rollout(k, base=True)
         if perfect:
             return
         starting = set()
@@ -356,6 +399,7 @@ class ClosedLoopExpert:
             best_fn()
             todo.remove(best_fn)
             self.chosen += 1
+            self._version += 1
 
     def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
         """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""
@@ -376,3 +420,12 @@ class ClosedLoopExpert:
             self.nogate[span, fingers] = True
 
         return [deeper, aim, earlier, no_wait]
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    """Whether two controller states (dicts of arrays or None) are identical."""
+    for key, va in a.items():
+        vb = b[key]
+        if (va is None) != (vb is None) or (va is not None and not np.array_equal(va, vb)):
+            return False
+    return True

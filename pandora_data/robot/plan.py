@@ -110,7 +110,7 @@ def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
 
     base = cfg.lead_steps
     led = release_for_jumps(lead_schedule(kof, base, cfg.hold_steps, cfg.hold_near_m),
-                            cfg.transport_speed)
+                            cfg.transport_speed, jump_m=cfg.jump_m)
     targets = robot_targets(fingertips, led, press_depth_m=cfg.press_depth_m,
                             clearance_m=cfg.clearance_m, hand_scale=cfg.hand_scale)
     hover = led < 0
@@ -188,8 +188,8 @@ def approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
             guided[s, f] = True
     return guided
 
-def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONTROL_TIMESTEP_S
-                      ) -> np.ndarray:
+def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONTROL_TIMESTEP_S,
+                      jump_m: float = _JUMP_M) -> np.ndarray:
     """Ends held keys early where the same hand must leap to its next onset.
 
     A hand holding keys (a bass note) while its next onset lies far from them (centroids ``_JUMP_M``
@@ -226,7 +226,7 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
                 key = out[end - 1, f]
                 end = press_end(out, end - 1, f)  # it may be held on through the onset
                 dist = abs(goal_y - y[key])
-                if dist < _JUMP_M:  # the hand plays both from about one position: keep holding
+                if dist < jump_m:  # the hand plays both from about one position: keep holding
                     continue
                 need = int(np.ceil(dist / speed_m_s / dt))
                 if end <= t0 - need:

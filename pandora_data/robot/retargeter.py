@@ -295,6 +295,7 @@ def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
         history.append({**prf(m), "missed": int(m["onsets_missed"]),
                         "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
                         "gated": expert.gated, "lookahead_corrections": expert.chosen,
+                        "rollouts_reused": expert.reused,
                         "seconds": round(time.perf_counter() - t0, 2)})
         log(f"retarget pass {p}: onset F1 {m['onset_f1']:.3f}, F1 {m['f1']:.3f}, "
             f"coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, wrong {m['onsets_wrong']}")

@@ -1,45 +1,36 @@
 """Stage ``retarget``: human fingertip trajectories -> RoboPianist actions, checked in physics.
 
 Inputs: ``trajectory.parquet`` and ``aligned.mid`` (align stage). Outputs: ``episode.parquet``
-(exactly :data:`pandora_data.schema.EPISODE_COLUMNS`) and ``retarget_extra.parquet`` (targets, IK
-fingertips and errors, joint positions, simulated fingertips and keys, per step).
+(exactly :data:`pandora_data.schema.EPISODE_COLUMNS`; its meta carries the replay figures) and
+``retarget_extra.parquet`` (targets, IK fingertips and errors, joint positions, simulated
+fingertips and keys, the commanded press schedule, per step). Options: the fields of
+:class:`~pandora_data.robot.config.RetargetConfig` (``retarget.<field>``).
 
 Two actions per step:
 
-* ``action.nominal``: IK on the raw human fingertips (only scaled to the robot hand), mapped to
-  RoboPianist's action with the servo-lag feed-forward. No knowledge of the piano's physics.
-* ``action``: the corrected expert, the action actually applied in a closed-loop replay.
-  Playing fingertips go exactly onto their keys at ``retarget.press_depth_m`` below the key top,
-  one step early (keys go down about a step after the finger is commanded), the others
-  ``retarget.clearance_m`` above the keys, with the IK holding their PIP/DIP joints and tips
-  above the key tops as hard constraints and weighting their targets by
-  ``retarget.hover_weight``. A finger waits above its key for a few steps before pressing it
-  and lifts straight off after. Holds that would keep a hand from leaping to its next onset
-  are released early (:func:`release_for_jumps`), and presses the IK cannot reach
-  (``retarget.drop_mm``) are handed to the other hand's thumb or rolled within the onset
-  tolerance (:func:`hand_over`), else dropped instead of spreading their error over the hand.
-  While a hand approaches a press, its hovering fingers already take the hand shape of that
-  onset (:func:`_shape_ahead`). The forearm slides are slow servos (~0.4 s to settle): their
-  commands are solved for against a model of the servo (:func:`servo_forearm`,
-  :mod:`pandora_data.robot.servo`), so a leap starts as soon as the hand is free, and the IK is
-  solved again with the forearms where those commands take them. The finger feed-forward starts
-  from RoboPianist's zero pose.
-  During the replay (:class:`~pandora_data.robot.expert.ClosedLoopExpert`, RoboPianist ``replay``'s
-  controller hook) each step
-  re-plans the forearm commands from the measured slide state (receding horizon), adds
-  ``retarget.joint_kp`` (the wrist: ``retarget.wrist_kp``) times the last step's tracking error
-  to the other actuators' commands,
-  holds a finger above the keys while it is not yet over the key it must press
-  (``retarget.gate_mm``), and re-solves the IK of the step when the physics showed a finger
-  touching a key it must not play (lift it, or nudge a pressing finger off its neighbour) or a
-  key late going down (press deeper). Before each press (``retarget.lookahead``) it plays the
-  next steps on a copy of the physics with a few corrections and keeps the best one
-  (its ``_decide``). The replay is repeated ``retarget.correction_passes`` more times with
-  iterative learning control (:func:`learn_feedforward`): each pass adds
-  ``retarget.ilc_gain`` times the joint tracking errors of the pass before to the hand
-  actuators' commands, where the hand plays, so the weak servos (the thumb base's kp is 0.4, the
-  wrist's 8) are led by what they missed last time. The best pass by note-onset F1 is kept;
-  replaying its ``action`` open loop reproduces its key states.
+* ``action.nominal``: the expert plan open loop, before any closed-loop correction: the IK of the
+  retargeted targets (pressing fingertips on their keys at the press depth, the others above the
+  keys, the forearms planned against their servos) mapped to RoboPianist's action with the
+  servo-lag feed-forward (:func:`pandora_data.robot.retargeter.plan_expert`). The residual a
+  policy learns (``action - action.nominal``) is the closed-loop correction only.
+* ``action``: the corrected expert, the action actually applied in the best closed-loop replay
+  (:func:`pandora_data.robot.retargeter.correct`,
+  :class:`~pandora_data.robot.expert.ClosedLoopExpert`); replayed open loop it reproduces that
+  replay's key states.
+
+The plan (:mod:`pandora_data.robot.plan`): presses are commanded ``lead_steps`` before their goal
+onset, the led steps only reaching ``lead_depth_m`` into the key (a key sounds near the bottom of
+its travel only), and released ``hold_steps`` after the goal releases them (a key commanded up at
+step t is already up after it). Holds that would keep a hand from leaping to its next onset are
+released early (:func:`~pandora_data.robot.plan.release_for_jumps`), presses the IK cannot reach
+are handed to the other hand's thumb or rolled (:func:`~pandora_data.robot.plan.hand_over`), else
+dropped. The closed-loop passes (:mod:`pandora_data.robot.retargeter`,
+:mod:`pandora_data.robot.ilc`) learn a feed-forward from each pass's tracking errors; the kept
+pass is chosen by note-onset F1, then per-step F1 (never with more wrong onsets).
+
+The report gives, for the kept pass (``replay``) and the nominal (``nominal_replay``),
+RoboPianist's per-step precision/recall/F1, note-onset F1 and the key-down ``coverage`` of the
+goal (:mod:`pandora_data.metrics`).
 """
 
 from __future__ import annotations
