@@ -4,8 +4,9 @@ Runs fetch + align (the MIDI-only planner's demonstrations) and then the retarge
 robopianist's two bundled songs and prints, per song, the
 corrected expert's and the nominal's replay metrics, the IK error, and the speeds, plus the bare
 RoboPianist env's steps/s on the same song (zero actions) as the ratio's reference. The stage's
-own speed is given as seconds of stage time per second of music (<= 1: real time on one core)
-and as episode steps per stage second against the bare env's step rate.
+own speed is given as CPU seconds of the stage per second of music (<= 1: real time on one
+core; CPU time, so that other load on a shared machine does not count) and as episode steps per
+stage CPU second against the bare env's step rate.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_retarget.py [--passes N]
         [--workdir W --song S ...]
@@ -99,17 +100,18 @@ def main() -> None:
                                options={} if args.passes is None else
                                {"retarget.correction_passes": args.passes},
                                log=lambda m: None)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rep = retarget.run(ctx)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             bare = _bare_env_rate(aligned)
-            out[name] = {**rep, "stage_s": wall, "bare_env_steps_per_s": bare}
+            out[name] = {**rep, "stage_s": wall, "stage_cpu_s": cpu, "bare_env_steps_per_s": bare}
             tm = rep["timings"]
             music_s = rep["frames"] * CONTROL_TIMESTEP_S
-            print(f"{name}: {rep['frames']} frames ({music_s:.1f} s of music), stage {wall:.1f} s"
-                  f" = {wall / music_s:.2f} s per s of music ({music_s / wall:.2f}x real time); "
-                  f"{rep['frames'] / wall:.1f} episode steps per stage s vs bare env {bare:.0f} "
-                  f"steps/s (ratio {rep['frames'] / wall / bare:.3f})")
+            print(f"{name}: {rep['frames']} frames ({music_s:.1f} s of music), stage {wall:.1f} s "
+                  f"wall, {cpu:.1f} s CPU = {cpu / music_s:.2f} CPU s per s of music "
+                  f"({music_s / cpu:.2f}x real time per core); {rep['frames'] / cpu:.1f} episode "
+                  f"steps per stage CPU s vs bare env {bare:.0f} steps/s (ratio "
+                  f"{rep['frames'] / cpu / bare:.3f})")
             print(f"  timings {json.dumps(rep['timings'])}")
             print(f"  expert  replay {json.dumps(rep['replay'])}")
             print(f"  nominal replay {json.dumps(rep['nominal_replay'])}")
@@ -128,8 +130,8 @@ def main() -> None:
                   f"{tm['replay_steps_per_s']} steps/s vs bare env {bare:.0f} steps/s "
                   f"(ratio {tm['replay_steps_per_s'] / bare:.2f})")
     print(json.dumps({k: {"replay": v["replay"], "nominal_replay": v["nominal_replay"],
-                          "stage_s_per_music_s": round(v["stage_s"] / (v["frames"]
-                                                                       * CONTROL_TIMESTEP_S), 3)}
+                          "stage_cpu_s_per_music_s": round(v["stage_cpu_s"] / (
+                              v["frames"] * CONTROL_TIMESTEP_S), 3)}
                       for k, v in out.items()}))
 
 

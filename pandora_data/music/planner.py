@@ -6,7 +6,8 @@ For a song with no video (or for the frames a video cannot explain) this plans, 
 1. which hand plays each note: a Viterbi pass over the chords (notes starting in the same control
    step), each state a split of the chord's pitch-sorted notes between the hands, costed by hand
    capacity (four comfortable fingers, the thumb as a fifth), the Shadow Hand's measured reach
-   (index->little ~9.4 cm), hand travel, the hands' minimum gap (12 cm) and a weak register prior;
+   (index->little ~9.4 cm), hand travel, the hands' centres' minimum gap (12 cm), a weak register
+   prior;
 2. which finger: per hand a Viterbi pass whose states are order-preserving finger combinations for
    the chord (a "hand position": the combination fixes where the index finger sits), costed by the
    measured reach between each pair of fingers, cramping (fingers are ~18 mm wide), thumb use (the
@@ -64,7 +65,10 @@ THUMB_REST_X_M = 0.055
 _THUMB_REACH_M = 3 * WHITE_KEY_PITCH_M
 HAND_REACH_M = 4 * WHITE_KEY_PITCH_M  # index->little (~9.4 cm)
 HAND_REACH_THUMB_M = HAND_REACH_M + _THUMB_REACH_M  # thumb->little at full stretch
-MIN_HAND_GAP_M = 0.12  # the retarget IK's default min forearm-to-forearm distance
+# The two hands' key centres (their fingers' mean y) closer than this cost (_W_HANDS_GAP). Not the
+# retarget IK's hard forearm-to-forearm gap (pandora_data.robot.config.MIN_HAND_GAP_M, 0.155 m):
+# the forearms sit behind the hands' outer fingers, so their centres may come closer.
+HAND_CENTRE_GAP_M = 0.12
 # Free fingers hover this far above the black-key tops (the Shadow Hand's middle phalanges hang
 # below the tips' line when curled: 3 cm keeps them off the keys).
 HOVER_ABOVE_BLACK_M = 0.03
@@ -84,7 +88,7 @@ _W_SPAN_HARD = 20.0  # per cm above HAND_REACH_THUMB_M (out of reach: flagged)
 _W_HELD_SPAN = 0.3  # per cm that held keys add beyond the reach (they are released early)
 _W_REGISTER = 0.3  # per 10 cm on the "wrong" side of middle C
 _W_HAND_MOVE = 1.0  # per 10 cm of hand-centre travel
-_W_HANDS_GAP = 2.0  # per cm the two hands' centres come closer than MIN_HAND_GAP_M
+_W_HANDS_GAP = 2.0  # per cm the two hands' centres come closer than HAND_CENTRE_GAP_M
 _W_HANDS_CROSS = 50.0  # left hand centre right of the right hand's
 _W_HELD_CROSS = 10.0  # a new note of one hand on the other side of a key the other hand holds
 
@@ -240,7 +244,7 @@ def assign_hands(key_y: np.ndarray, steps: np.ndarray, hold_end: np.ndarray
                 if lc is not None and rc is not None:
                     if lc > rc:
                         cost += _W_HANDS_CROSS
-                    cost += _W_HANDS_GAP * max(0.0, MIN_HAND_GAP_M - (rc - lc)) / _GAP_CM
+                    cost += _W_HANDS_GAP * max(0.0, HAND_CENTRE_GAP_M - (rc - lc)) / _GAP_CM
                 for _hoff, hy, hh in held_now:
                     if hh == LEFT and len(right_y) and right_y.min() < hy:
                         cost += _W_HELD_CROSS

@@ -35,6 +35,7 @@ _APPROACH_M = 0.02  # ... this far above the key top
 _LIFT_STEPS = 1
 _HAND_OVER_REACH_M = 0.12  # thumb to the hand's furthest key when it takes the other's note
 _RELEASE_M = 0.006  # above the key top between two strikes of the same key
+_CALM_STEPS = 4  # a press is led at a shallow depth only after this many steps without presses
 
 
 def press_end(kof: np.ndarray, t: int, f: int) -> int:
@@ -93,6 +94,22 @@ def led_steps(kof: np.ndarray, led: np.ndarray, lead: int) -> np.ndarray:
     return ahead
 
 
+def _calm(led: np.ndarray) -> np.ndarray:
+    """(T, 10) bool: no press of the finger's hand starts, and the finger presses nothing, in the
+    ``_CALM_STEPS`` steps before (a finger with time to settle over its key needs no push)."""
+    starts = press_starts(led)
+    n = len(led)
+    out = np.zeros(led.shape, dtype=bool)
+    for h in range(2):
+        sl = slice(h * schema.FINGERS_PER_HAND, (h + 1) * schema.FINGERS_PER_HAND)
+        hand_start = starts[:, sl].any(axis=1)
+        for t in range(n):
+            lo = max(t - _CALM_STEPS, 0)
+            if not hand_start[lo:t].any():
+                out[t, sl] = ~(led[lo:t, sl] >= 0).any(axis=0)
+    return out
+
+
 def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robot targets for the corrected expert: led press schedule, releases, approaches.
@@ -116,7 +133,7 @@ def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
     hover = led < 0
     g = geometry()
     if cfg.lead_depth_m is not None:  # the led steps only reach into the key, not to the bottom
-        ahead = led_steps(kof, led, base)
+        ahead = led_steps(kof, led, base) & _calm(led)
         keys = led[ahead]
         targets[ahead, 2] = g.top_z[keys] - min(cfg.lead_depth_m, cfg.press_depth_m)
     # A re-struck key: in the one-step gap lift just off the key instead of flying to hover.

@@ -35,6 +35,7 @@ goal (:mod:`pandora_data.metrics`).
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -106,6 +107,7 @@ def _read_trajectory(ctx: StageContext, n: int) -> dict[str, np.ndarray]:
 def run(ctx: StageContext) -> dict[str, Any]:
     from pandora_data.robot.retargeter import Retargeter, correct, plan_expert, schedule_presses
 
+    cpu0 = time.process_time()
     cfg = config(ctx)
     rt = Retargeter(cfg, ctx.wd.aligned_midi, progress=ctx.progress)
     tr = _read_trajectory(ctx, rt.steps)
@@ -116,6 +118,11 @@ def run(ctx: StageContext) -> dict[str, Any]:
     kept = correct(rt, plan, tr["goal"], log=ctx.log)
     report = _report(rt, sched, plan, kept, nominal_rep)
     _write(ctx, tr, rt, plan, kept, nominal_rep, report)
+    # CPU time, not wall time: the per-core speed, whatever else the machine runs.
+    cpu = time.process_time() - cpu0
+    report["timings"]["cpu_s"] = round(cpu, 2)
+    report["timings"]["cpu_s_per_music_s"] = round(
+        cpu / (rt.steps * schema.CONTROL_TIMESTEP_S), 3)
     return report
 
 
