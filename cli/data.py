@@ -198,10 +198,13 @@ def info(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder."
         from rich.table import Table
 
         t = Table(title=str(shards_dir))
-        for c in ("song", "frames", "duration (s)"):
+        for c in ("song", "frames", "duration (s)", "expert F1 / onset F1 / coverage"):
             t.add_column(c)
         for s in d["songs"]:
-            t.add_row(str(s["id"]), str(s["frames"]), f"{s['duration_s']:.1f}")
+            rep = s.get("replay") or {}
+            figs = " / ".join(f"{rep[k]:.3f}" if k in rep else "-"
+                              for k in ("f1", "onset_f1", "coverage"))
+            t.add_row(str(s["id"]), str(s["frames"]), f"{s['duration_s']:.1f}", figs)
         console.print(t)
         console.print(f"{d['total_frames']} frames, {d['duration_s']:.1f} s")
         for f in d["features"]:

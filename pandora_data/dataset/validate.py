@@ -382,7 +382,10 @@ def info(root: Path | str) -> dict:
         m = r.episode_meta(i)
         songs.append({"id": m["song_id"], "episode_index": i, "frames": m["length"],
                       "duration_s": round(m["length"] / r.fps, 3), "task": m["tasks"][0],
-                      "split": m.get("split")})
+                      "split": m.get("split"),
+                      # The retarget stage's replay figures (P/R/F1, onset F1, coverage).
+                      **{k: ((m.get("meta") or {}).get("episode") or {}).get(k)
+                         for k in ("replay", "nominal_replay")}})
     data_files = sorted({str(r.data_file(i).relative_to(r.root)) for i in range(r.num_episodes)})
     size = sum((r.root / p).stat().st_size for p in data_files if (r.root / p).exists())
     out = {
