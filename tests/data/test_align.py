@@ -268,3 +268,16 @@ def test_real_clip_t13_visual_offset_and_fingering(tmp_path):
     assert rep["octave_shift_auto"] == 1  # the MIDI is an octave low against the keys played
     assert abs(rep["offset_s"] - dataset_offset) < 0.15
     assert rep["notes_explained"] > 0.6
+
+
+def test_video_fingertips_interpolated_across_missing_detections_are_marked_filled():
+    from pandora_data.stages.align import _filled
+
+    fp_t = np.arange(10) / 30.0  # a 30 fps video
+    xyz = np.zeros((10, 10, 3))
+    valid = np.ones((10, 10), dtype=bool)
+    valid[3:7, 2] = False  # finger 2 not detected for 4 frames
+    times = np.array([1, 4.5, 8]) / 30.0
+    out = _filled(times, fp_t, xyz, valid)
+    assert not out[:, [0, 1, 3]].any()  # measured (or interpolated between neighbours)
+    assert out[:, 2].tolist() == [False, True, False]
