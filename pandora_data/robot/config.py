@@ -43,6 +43,11 @@ class RetargetConfig:
             key without sounding it early. None: the press depth.
         hold_near_m: a hold is extended by ``hold_steps`` only where the hand's next onset in
             that time lies this close (y) to the held key (m); None: always.
+        held_plan: also play, in a first closed-loop pass, a plan that holds every note to its goal
+            release (``held_hold_steps``, ``held_lead_depth_m`` in place of ``hold_steps`` and
+            ``lead_depth_m``); the learning passes continue the better plan. Twinkle, first pass:
+            per-step F1 0.737 with today's schedule, 0.889 held; nocturne loses onsets held.
+        held_hold_steps, held_lead_depth_m: that plan's hold (steps) and led depth (m).
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
@@ -72,6 +77,9 @@ class RetargetConfig:
     hold_steps: int = -1
     lead_depth_m: float | None = None
     hold_near_m: float | None = None
+    held_plan: bool = True
+    held_hold_steps: int = 1
+    held_lead_depth_m: float | None = -0.005
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
@@ -97,6 +105,9 @@ class RetargetConfig:
             "hold_steps": -5 <= self.hold_steps <= 5,
             "lead_depth_m": self.lead_depth_m is None or -0.03 <= self.lead_depth_m <= 0.03,
             "hold_near_m": self.hold_near_m is None or self.hold_near_m >= 0.0,
+            "held_hold_steps": -5 <= self.held_hold_steps <= 5,
+            "held_lead_depth_m": self.held_lead_depth_m is None
+            or -0.03 <= self.held_lead_depth_m <= 0.03,
             "min_hand_gap_m": 0.0 <= self.min_hand_gap_m <= 0.5,
             "hover_weight": 0.0 <= self.hover_weight <= 10.0,
             "transport_speed": self.transport_speed >= 0.0,

@@ -162,6 +162,23 @@ def _drop_unreachable(rt: Retargeter, fingertips: np.ndarray, kof: np.ndarray
     return out, dropped, res
 
 
+def plans(rt: Retargeter, fingertips: np.ndarray, sched: Schedule, sustain: np.ndarray
+          ) -> list[ExpertPlan]:
+    """The expert plans :func:`correct` chooses between: the configured schedule and, with
+    ``retarget.held_plan``, one that holds every note to its goal release
+    (``held_hold_steps``, ``held_lead_depth_m``)."""
+    import dataclasses
+
+    out = [plan_expert(rt, fingertips, sched, sustain)]
+    cfg = rt.cfg
+    if cfg.held_plan:
+        held = dataclasses.replace(cfg, hold_steps=cfg.held_hold_steps,
+                                   lead_depth_m=cfg.held_lead_depth_m)
+        if held != cfg:
+            out.append(plan_expert(rt, fingertips, sched, sustain, held))
+    return out
+
+
 def schedule_presses(rt: Retargeter, fingertips: np.ndarray, kof: np.ndarray) -> Schedule:
     """Drops, hands over or rolls the presses the IK cannot reach, and checks the result again."""
     kof, unreachable, checked = _drop_unreachable(rt, fingertips, kof)
@@ -203,8 +220,9 @@ class ExpertPlan:
 
 
 def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
-                sustain: np.ndarray) -> ExpertPlan:
-    """Targets, IK and open-loop action of the expert.
+                sustain: np.ndarray, cfg: RetargetConfig | None = None) -> ExpertPlan:
+    """Targets, IK and open-loop action of the expert (schedule options of ``cfg``, default the
+    retargeter's).
 
     The forearm commands are planned against the servos (:func:`servo_forearm`) from a first IK
     with the forearms free (the last reachability check's, where it kept every press), and the IK
@@ -213,12 +231,14 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
     """
     from pandora_data.robot.servo import servo_forearm
 
-    cfg = rt.cfg
+    own = cfg is None or cfg == rt.cfg
+    cfg = rt.cfg if cfg is None else cfg
     targets, led, guided = expert_targets(fingertips, sched.kof, cfg)
     clear, weights = ik_masks(led, guided, cfg)
     n = len(targets)
     rt.progress("retarget expert IK", n, 0)
-    free = sched.checked if sched.checked is not None else rt.solve(targets, clear, weights)
+    checked = sched.checked if own else None  # the check solved the retargeter's own plan
+    free = checked if checked is not None else rt.solve(targets, clear, weights)
     fixed, arm_u, terms = servo_forearm(free.qpos, led, guided, rt.forearm_qpos, rt.servos,
                                         rt.arm_lo, rt.arm_hi)
     res = rt.solve(targets, clear, weights, fixed=fixed)
@@ -237,12 +257,14 @@ class Corrected:
         actions: (T, 45) the applied command (replays open loop to the same key states).
         replay: its :class:`~pandora_data.robot.env.ReplayResult`.
         best_pass: which pass it was (0 = the first).
+        plan: which plan it played (an index into the plans given to :func:`correct`).
         history: per pass, its figures.
     """
 
     actions: np.ndarray
     replay: Any
     best_pass: int
+    plan: int = 0
     history: list[dict] = field(default_factory=list)
 
 
@@ -263,57 +285,91 @@ def better_pass(m: dict, best: dict, top_onset_f1: float) -> bool:
     return (m["f1"], m["onset_f1"]) > (best["f1"], best["onset_f1"])
 
 
-def correct(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray,
+def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
             log: Callable[[str], None] = print) -> Corrected:
     """Closed-loop passes with learnt feed-forward; the best by :func:`better_pass` is kept.
 
-    The first pass's lookahead decides at every step. A later pass keeps the corrections the
-    pass before chose and decides again only where that pass missed an onset or sounded a wrong
-    one (``retarget.relook_all`` decides everywhere again); where it played its notes, more
-    rollouts would only re-choose what already worked. The passes stop early once
-    ``retarget.patience`` passes in a row did not beat the best.
+    Each plan (schedule variant, see :func:`plan_expert`) gets a first pass; the learning passes
+    continue the plan whose first pass was best. The first pass's lookahead decides at every
+    step. A later pass keeps the corrections the pass before chose and decides again only where
+    that pass missed an onset or sounded a wrong one (``retarget.relook_all`` decides everywhere
+    again); where it played its notes, more rollouts would only re-choose what already worked.
+    The passes stop early once ``retarget.patience`` passes in a row did not beat the best.
     """
-    from pandora_data.robot.expert import ClosedLoopExpert, ContactMap
+    from pandora_data.robot.expert import ContactMap
     from pandora_data.robot.ilc import learn_feedforward
 
     cfg = rt.cfg
     cmap = ContactMap(rt.env)
-    feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
-    memo: dict = {}  # the plan's online IK answers and MPC laws, for every pass
-    best: Corrected | None = None
     history: list[dict] = []
-    corrections = decide_at = None
-    stale, top = 0, 0.0
-    for p in range(cfg.correction_passes + 1):
-        expert = ClosedLoopExpert(rt.ik, plan.targets, plan.led, goal, plan.ik.qpos, cmap, cfg,
-                                  plan.actions, plan.clear, plan.arm, feedforward=feedforward,
-                                  memo=memo, corrections=corrections, decide_at=decide_at)
-        t0 = time.perf_counter()
-        rep = rt.replay(plan.actions, controller=expert)
-        rt.timings.online_s += time.perf_counter() - t0
-        m = rep.metrics
-        history.append({**prf(m), "missed": int(m["onsets_missed"]),
-                        "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
-                        "gated": expert.gated, "lookahead_corrections": expert.chosen,
-                        "rollouts_reused": expert.reused,
-                        "seconds": round(time.perf_counter() - t0, 2)})
-        log(f"retarget pass {p}: onset F1 {m['onset_f1']:.3f}, F1 {m['f1']:.3f}, "
-            f"coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, wrong {m['onsets_wrong']}")
-        top = max(top, m["onset_f1"])
-        if best is None or better_pass(m, best.replay.metrics, top):
-            best = Corrected(rep.actions, rep, p)
-            stale = 0
-        else:
-            stale += 1
-        if (m["onset_f1"] >= 1.0 and m["coverage"] >= 1.0) or stale >= cfg.patience:
+    best: Corrected | None = None
+    top = 0.0
+    start = None
+    for i, plan in enumerate(plans):
+        rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log, i)
+        top = max(top, rep.metrics["onset_f1"])
+        if best is None or better_pass(rep.metrics, best.replay.metrics, top):
+            best = Corrected(rep.actions, rep, len(history) - 1, plan=i)
+            start = (rep, expert)
+        if _perfect(rep.metrics):
+            break
+    plan = plans[best.plan]
+    rep, expert = start
+    memo = expert.memo  # the plan's online IK answers and MPC laws, for every pass
+    feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
+    stale = 0
+    for _ in range(cfg.correction_passes):
+        if _perfect(rep.metrics) or stale >= cfg.patience:
             break
         feedforward = learn_feedforward(feedforward, expert.tracking_error, plan.led, plan.guided,
                                         cfg.ilc_gain)
+        decide_at = corrections = None
         if not cfg.relook_all:
             decide_at, keep = _trouble(rep.key_states, goal)
             corrections = tuple(np.where(keep[:, None], c, 0 * c) for c in expert.corrections)
+        rep, expert = _one_pass(rt, plan, goal, cmap, memo, feedforward, corrections, decide_at,
+                                history, log, best.plan)
+        top = max(top, rep.metrics["onset_f1"])
+        if better_pass(rep.metrics, best.replay.metrics, top):
+            best = Corrected(rep.actions, rep, len(history) - 1, plan=best.plan)
+            stale = 0
+        else:
+            stale += 1
     best.history = history
     return best
+
+
+def _perfect(m: dict) -> bool:
+    return m["onset_f1"] >= 1.0 and m["coverage"] >= 1.0
+
+
+def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: dict,
+              feedforward, corrections, decide_at, history: list[dict],
+              log: Callable[[str], None], index: int):
+    """One closed-loop replay of ``plan``; appends its figures to ``history``.
+
+    Returns:
+        (its :class:`~pandora_data.robot.env.ReplayResult`, its
+        :class:`~pandora_data.robot.expert.ClosedLoopExpert`).
+    """
+    from pandora_data.robot.expert import ClosedLoopExpert
+
+    expert = ClosedLoopExpert(rt.ik, plan.targets, plan.led, goal, plan.ik.qpos, cmap, rt.cfg,
+                              plan.actions, plan.clear, plan.arm, feedforward=feedforward,
+                              memo=memo, corrections=corrections, decide_at=decide_at)
+    t0 = time.perf_counter()
+    rep = rt.replay(plan.actions, controller=expert)
+    rt.timings.online_s += time.perf_counter() - t0
+    m = rep.metrics
+    history.append({**prf(m), "plan": index, "missed": int(m["onsets_missed"]),
+                    "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
+                    "gated": expert.gated, "lookahead_corrections": expert.chosen,
+                    "rollouts_reused": expert.reused,
+                    "seconds": round(time.perf_counter() - t0, 2)})
+    log(f"retarget pass {len(history) - 1} (plan {index}): onset F1 {m['onset_f1']:.3f}, "
+        f"F1 {m['f1']:.3f}, coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, "
+        f"wrong {m['onsets_wrong']}")
+    return rep, expert
 
 
 def _trouble(key_states: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -105,7 +105,7 @@ def _read_trajectory(ctx: StageContext, n: int) -> dict[str, np.ndarray]:
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
-    from pandora_data.robot.retargeter import Retargeter, correct, plan_expert, schedule_presses
+    from pandora_data.robot.retargeter import Retargeter, correct, plans, schedule_presses
 
     cpu0 = time.process_time()
     cfg = config(ctx)
@@ -113,9 +113,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     tr = _read_trajectory(ctx, rt.steps)
     sustain = tr["goal"][:, schema.NUM_KEYS]
     sched = schedule_presses(rt, tr["fingertips"], tr["kof"])
-    plan = plan_expert(rt, tr["fingertips"], sched, sustain)
+    candidates = plans(rt, tr["fingertips"], sched, sustain)
+    kept = correct(rt, candidates, tr["goal"], log=ctx.log)
+    plan = candidates[kept.plan]
     nominal_rep = rt.replay(plan.actions)  # the plan open loop: no closed-loop correction
-    kept = correct(rt, plan, tr["goal"], log=ctx.log)
     report = _report(rt, sched, plan, kept, nominal_rep)
     _write(ctx, tr, rt, plan, kept, nominal_rep, report)
     # CPU time, not wall time: the per-core speed, whatever else the machine runs.
@@ -180,6 +181,7 @@ def _report(rt, sched, plan, kept, nominal_rep) -> dict[str, Any]:
         "chords_rolled": sched.rolled,
         "correction_passes": len(kept.history) - 1,
         "best_pass": kept.best_pass,
+        "plan": ["configured", "held"][kept.plan],
         "passes": kept.history,
         "onsets": int(rep.metrics["onsets"]),
         "onsets_hit": int(rep.metrics["onsets_hit"]),
