@@ -63,8 +63,10 @@ class RetargetConfig:
             nocturne 0.839 at 0.3, 0.865 at 0.8.
         lookahead: before each press, play the next steps on a copy of the physics with a few
             corrections and keep the best.
-        relook_all: every pass's lookahead decides at every step (else a pass after the first
-            decides only where the pass before missed or sounded a wrong onset).
+        relook_all: every pass's lookahead decides at every step. Off, a pass after the first
+            keeps the corrections of the pass before and decides only where that pass missed or
+            sounded a wrong onset: cheaper, but on nocturne (hold_steps 0) the learning passes
+            then went 0.839 -> 0.824 -> 0.823 onset F1 with wrong onsets 9 -> 20 -> 26.
         patience: stop the passes once this many in a row did not beat the best (count).
     """
 
@@ -90,7 +92,7 @@ class RetargetConfig:
     joint_kp: float = 0.3
     wrist_kp: float = 0.8
     lookahead: bool = True
-    relook_all: bool = False
+    relook_all: bool = True
     patience: int = 2
 
     def validate(self) -> None:

@@ -291,10 +291,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
 
     Each plan (schedule variant, see :func:`plan_expert`) gets a first pass; the learning passes
     continue the plan whose first pass was best. The first pass's lookahead decides at every
-    step. A later pass keeps the corrections the pass before chose and decides again only where
-    that pass missed an onset or sounded a wrong one (``retarget.relook_all`` decides everywhere
-    again); where it played its notes, more rollouts would only re-choose what already worked.
-    The passes stop early once ``retarget.patience`` passes in a row did not beat the best.
+    step, and so does every later one (``retarget.relook_all``; off, a later pass keeps the
+    corrections of the pass before and decides again only where that pass missed an onset or
+    sounded a wrong one). The passes stop early once ``retarget.patience`` passes in a row did
+    not beat the best.
     """
     from pandora_data.robot.expert import ContactMap
     from pandora_data.robot.ilc import learn_feedforward
