@@ -47,7 +47,8 @@ class RetargetConfig:
             release (``held_hold_steps``, ``held_lead_depth_m`` in place of ``hold_steps`` and
             ``lead_depth_m``); the learning passes continue the better plan. Twinkle, first pass:
             per-step F1 0.737 with today's schedule, 0.889 held; nocturne loses onsets held.
-        held_hold_steps, held_lead_depth_m: that plan's hold (steps) and led depth (m).
+        held_hold_steps, held_lead_depth_m, held_jump_m: that plan's hold (steps), led depth (m)
+            and leap distance (m; ``jump_m``).
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
@@ -82,6 +83,7 @@ class RetargetConfig:
     held_plan: bool = True
     held_hold_steps: int = 1
     held_lead_depth_m: float | None = -0.005
+    held_jump_m: float = 0.12
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
@@ -108,6 +110,7 @@ class RetargetConfig:
             "lead_depth_m": self.lead_depth_m is None or -0.03 <= self.lead_depth_m <= 0.03,
             "hold_near_m": self.hold_near_m is None or self.hold_near_m >= 0.0,
             "held_hold_steps": -5 <= self.held_hold_steps <= 5,
+            "held_jump_m": self.held_jump_m >= 0.0,
             "held_lead_depth_m": self.held_lead_depth_m is None
             or -0.03 <= self.held_lead_depth_m <= 0.03,
             "min_hand_gap_m": 0.0 <= self.min_hand_gap_m <= 0.5,

@@ -166,14 +166,14 @@ def plans(rt: Retargeter, fingertips: np.ndarray, sched: Schedule, sustain: np.n
           ) -> list[ExpertPlan]:
     """The expert plans :func:`correct` chooses between: the configured schedule and, with
     ``retarget.held_plan``, one that holds every note to its goal release
-    (``held_hold_steps``, ``held_lead_depth_m``)."""
+    (``held_hold_steps``, ``held_lead_depth_m``, ``held_jump_m``)."""
     import dataclasses
 
     out = [plan_expert(rt, fingertips, sched, sustain)]
     cfg = rt.cfg
     if cfg.held_plan:
         held = dataclasses.replace(cfg, hold_steps=cfg.held_hold_steps,
-                                   lead_depth_m=cfg.held_lead_depth_m)
+                                   lead_depth_m=cfg.held_lead_depth_m, jump_m=cfg.held_jump_m)
         if held != cfg:
             out.append(plan_expert(rt, fingertips, sched, sustain, held))
     return out

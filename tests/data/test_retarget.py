@@ -49,7 +49,11 @@ def test_stage_writes_episode_and_report(song_dir):
         assert ep[name].shape == (n, *f.shape), name
         assert np.isfinite(ep[name].astype(np.float64)).all(), name
     for key in ("replay", "nominal_replay"):
-        assert set(report[key]) >= {"precision", "recall", "f1", "onset_f1"}
+        assert set(report[key]) >= {"precision", "recall", "f1", "onset_f1", "coverage"}
+        assert 0.0 <= report[key]["coverage"] <= 1.0
+    _, meta = tables.read_table(song_dir.episode)
+    assert meta["replay"] == report["replay"]  # the episode carries its figures (for info)
+    assert report["plan"] in ("configured", "held")
     assert set(report["ik_error_mm"]) == {"median", "p95"}
     assert report["ik_error_mm"]["median"] < 2.0
     assert report["correction_passes"] <= 1
@@ -57,10 +61,13 @@ def test_stage_writes_episode_and_report(song_dir):
     assert kept["missed"] == report["onsets"] - report["onsets_hit"]
     assert kept["onset_f1"] == report["replay"]["onset_f1"]
     assert report["presses_dropped"] >= 0
-    # Pressing at depth on the key beats the raw surface-touching nominal, and plays the scale.
+    # The closed-loop expert plays the scale, at least as well as its plan open loop (the
+    # nominal), and holds most of its notes.
     assert report["replay"]["onset_f1"] >= 0.8
     assert report["replay"]["onset_f1"] >= report["nominal_replay"]["onset_f1"]
+    assert report["replay"]["coverage"] >= 0.6
     assert not np.array_equal(ep["action"], ep["action.nominal"])
+    assert (ep["observation.fingertips_source"] == schema.FINGERTIPS_PLANNER).all()
     extra, _ = tables.read_table(song_dir.root / "retarget_extra.parquet")
     assert extra["targets"].shape == (n, 10, 3)
     # The recorded action is the closed-loop expert's applied command: open loop it replays the
