@@ -218,6 +218,13 @@ def test_lead_schedule_leads_the_press_and_keeps_the_release():
     assert out[2:6, 1].tolist() == [40] * 4 and out[6, 1] == -1 and out[7:10, 1].tolist() == [40] * 3
     held = lead_schedule(kof, lead=0, hold=1)
     assert (np.nonzero(held[:, 6] == 20)[0] == np.arange(4, 10)).all()  # held one step past
+    # The held plan's defaults keep a press to its goal release (key up after the step); only a
+    # re-strike gives up the step before its led re-press.
+    from pandora_data.robot.config import RetargetConfig
+
+    cfg = RetargetConfig()
+    held_plan = lead_schedule(kof, cfg.lead_steps, cfg.held_hold_steps)
+    assert (held_plan[4:9, 6] == 20).all() and (held_plan[3:6, 1] == 40).all()
     # The old behaviour (the whole press shifted) is hold = -lead.
     shifted = np.full_like(kof, -1)
     shifted[:-1] = kof[1:]
