@@ -1,6 +1,7 @@
 """Ray executor for the stage runner: one Ray task per song, same code path as local runs.
 
-``runner.run_songs(..., executor="ray")`` hands its songs here. Each song becomes one Ray task that
+``runner.run_songs(..., executor="ray")`` hands its songs here, through :class:`RayExecutor` (the
+Ray implementation of :class:`pandora_data.executors.Executor`). Each song becomes one Ray task that
 runs ``run_song_fn`` (``runner._run_song``) for its stages in order, exactly as a local worker
 process would, so skip-by-hash, atomic outputs, reports and per-song failure isolation are the
 same. Results come back in manifest order.
@@ -27,11 +28,13 @@ import queue as queue_mod
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pandora_data
 from pandora_data.errors import PandoraError
+from pandora_data.executors import RunSongFn, SongResult
 from pandora_data.manifest import Song
 
 _INSTALL_HINT = "--executor ray needs Ray: pip install 'pandora[scale]'"
@@ -164,7 +167,7 @@ def run_songs_ray(
     force: bool,
     run_song_fn: Callable[..., Any],
     show_progress: bool = True,
-) -> list[Any]:
+) -> list[SongResult]:
     """Runs ``stages`` for every song as one Ray task per song; results in manifest order.
 
     Args:
@@ -177,7 +180,7 @@ def run_songs_ray(
         show_progress: draw the songs/frames progress bars.
 
     Returns:
-        One ``runner.SongResult`` per song, in the order of ``songs``.
+        One :class:`SongResult` per song, in the order of ``songs``.
 
     Raises:
         PandoraError: Ray is not installed.
@@ -186,7 +189,6 @@ def run_songs_ray(
     from ray.util.queue import Queue
 
     from pandora_data.progress import SongProgress
-    from pandora_data.runner import SongResult
 
     if not songs:
         return []
@@ -200,7 +202,7 @@ def run_songs_ray(
         remote_queue = Queue(actor_options={"num_cpus": 0})
         refs = {task.remote(run_song_fn, s, workdir, list(stages), options, force,
                             remote_queue): s for s in songs}
-        by_id: dict[str, Any] = {}
+        by_id: dict[str, SongResult] = {}
         with SongProgress(len(songs), enabled=show_progress) as prog:
             prog.queue = _DrainingQueue(remote_queue)
             for s in songs:
@@ -222,3 +224,13 @@ def run_songs_ray(
             prog.drain()
         ray.kill(remote_queue.actor)
         return [by_id[s.id] for s in songs]
+
+
+@dataclass(frozen=True)
+class RayExecutor:
+    """One Ray task per song (``ray.*`` options: see the module docstring)."""
+
+    def run(self, songs: Sequence[Song], workdir: str, stages: list[str], options: dict,
+            force: bool, run_song: RunSongFn, show_progress: bool = True) -> list[SongResult]:
+        return run_songs_ray(songs, workdir, stages, options, force, run_song,
+                             show_progress=show_progress)
