@@ -47,6 +47,7 @@ from pandora_data.errors import StageError
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.runner import StageContext, StageSpec
 
+VERSION = 2  # bump when the stage's output changes for the same inputs and options
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
@@ -200,4 +201,8 @@ def _stats(err_mm: np.ndarray) -> dict[str, float | None]:
             "p95": round(float(np.percentile(err_mm, 95)), 3)}
 
 
-STAGE = StageSpec(name="retarget", run=run, inputs=_inputs, outputs=_outputs, params=_params)
+STAGE = StageSpec(
+    name="retarget", run=run, inputs=_inputs, outputs=_outputs, params=_params, version=VERSION,
+    code=tuple(f"pandora_data.robot.{m}" for m in (
+        "action", "config", "env", "expert", "ik", "ilc", "plan", "retargeter", "scene",
+        "schedule", "servo", "sim")) + ("pandora_data.metrics", "pandora_data.piano"))
