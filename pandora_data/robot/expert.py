@@ -83,6 +83,18 @@ class ClosedLoopExpert:
     with each of a few corrections of the pressing fingers (press deeper, aim off by the
     lateral error the plain rollout showed, press one step earlier, do not wait above a key)
     and keeps the one whose rollout plays the most onsets with the fewest wrong ones.
+
+    Args:
+        ik: the :class:`~pandora_data.robot.ik.HandsIK` the plan was solved with.
+        targets, led, clear: the plan's (T, 10, 3) targets (m), press schedule and clear mask.
+        goal: (T, 89) the goal roll. q_plan: (T, nq) the plan's IK. cmap: a :class:`ContactMap`.
+        cfg: the :class:`~pandora_data.robot.config.RetargetConfig` (gains, gate, lookahead).
+        plan_actions: (T, 45) the plan's open-loop action.
+        arm: the forearm MPC's ``(terms, servos, lo, hi)``, or None (open-loop forearms).
+        feedforward: (T, 44) learnt feed-forward added to the hand commands, or None.
+        memo: answers shared with other passes over the same plan (online IK, MPC laws).
+        corrections: a pass before's chosen corrections to start from, or None.
+        decide_at: (T,) bool, the steps whose lookahead decides (None: every step).
     """
 
     def __init__(self, ik, targets, led, goal, q_plan, cmap, cfg, plan_actions,
