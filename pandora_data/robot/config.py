@@ -68,9 +68,10 @@ class RetargetConfig:
             keeps the corrections of the pass before and decides only where that pass missed or
             sounded a wrong onset: cheaper, but on nocturne (hold_steps 0) the learning passes
             then went 0.839 -> 0.824 -> 0.823 onset F1 with wrong onsets 9 -> 20 -> 26.
-        patience: stop the passes once this many in a row did not beat the best (count). With 1,
-            nocturne at 9.7 / 10.3 mm stopped after its first learning pass (worse than the
-            first) and kept 0.847 / 0.871 onset F1; the learning passes need two tries.
+        patience: stop the passes once this many in a row did not beat the best (count; the
+            default, as many as there are passes, never stops early). Nocturne at 10.3 mm with
+            2 stopped after two learning passes worse than the first and kept 0.871 onset F1;
+            with 1, at 9.7 / 10.3 mm it kept 0.847 / 0.871 (0.881 at 9.7 mm with all passes).
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -97,7 +98,7 @@ class RetargetConfig:
     wrist_kp: float = 0.8
     lookahead: bool = True
     relook_all: bool = True
-    patience: int = 2
+    patience: int = 4
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""
