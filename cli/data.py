@@ -282,10 +282,14 @@ def info(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder."
         from rich.table import Table
 
         t = Table(title=escape(str(shards_dir)))
-        for c in ("song", "frames", "duration (s)"):
+        for c in ("song", "split", "frames", "duration (s)", "expert F1 / onset F1 / coverage"):
             t.add_column(c)
         for s in d["songs"]:
-            t.add_row(escape(str(s["id"])), str(s["frames"]), f"{s['duration_s']:.1f}")
+            rep = s.get("replay") or {}
+            figs = " / ".join(f"{rep[k]:.3f}" if k in rep else "-"
+                              for k in ("f1", "onset_f1", "coverage"))
+            t.add_row(escape(str(s["id"])), escape(str(s.get("split") or "-")), str(s["frames"]),
+                      f"{s['duration_s']:.1f}", figs)
         console.print(t)
         say(f"{d['total_frames']} frames, {d['duration_s']:.1f} s")
         for f in d["features"]:

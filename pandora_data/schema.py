@@ -126,6 +126,10 @@ class Feature:
         return d
 
 
+# observation.fingertips_source codes (the align stage's trajectory ``source``).
+FINGERTIPS_VIDEO, FINGERTIPS_PLANNER, FINGERTIPS_FILLED = 0, 1, 2
+
+
 INDEX_FEATURES: dict[str, Feature] = {
     "timestamp": Feature("float32", (), "s", "time since episode start (MIDI time)", stats=False),
     "frame_index": Feature("int64", (), "", "step within the episode", stats=False),
@@ -154,6 +158,12 @@ DATA_FEATURES: dict[str, Feature] = {
         "float32", (NUM_FINGERS, 3), "m", "human fingertip targets, piano frame",
         names={"finger": FINGER_NAMES, "axis": XYZ},
     ),
+    "observation.fingertips_source": Feature(
+        "int64", (NUM_FINGERS,), "",
+        "where observation.fingertips comes from, per finger: 0 video (tracked), "
+        "1 MIDI-only planner, 2 video gap filled by interpolation",
+        names=FINGER_NAMES, stats=False,
+    ),
     "observation.fingering": Feature(
         "float32", (NUM_FINGERS,), "", "1 where the finger should press a key at this step",
         names=FINGER_NAMES,
@@ -162,7 +172,7 @@ DATA_FEATURES: dict[str, Feature] = {
                       names=ACTION_NAMES),
     "action.nominal": Feature(
         "float32", (ACTION_DIM,), "rad|m|on",
-        "IK action from raw human targets, before press correction", names=ACTION_NAMES,
+        "open-loop IK action of the expert plan, before closed-loop correction", names=ACTION_NAMES,
     ),
 }
 

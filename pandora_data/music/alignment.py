@@ -25,6 +25,8 @@ from pandora_data.music.midi import MidiSong, load_midi, out_of_range_count
 from pandora_data.schema import NUM_FINGERS
 
 SOURCE_VIDEO, SOURCE_PLANNER = 0, 1  # a target's ``source``: the video, or the MIDI-only planner
+SOURCE_FILLED = 2  # ... or the video interpolated across missing detections (schema.FINGERTIPS_*)
+_FILLED_S = 0.04  # no valid sample this close (over one frame period of a 25-30 fps video)
 Tips = tuple[np.ndarray, np.ndarray, np.ndarray]  # (t (n,) s, xyz (n, 10, 3) m, valid (n, 10))
 
 FIX_OCTAVES = ("auto", "true", "false")
@@ -299,7 +301,8 @@ def fingertip_targets(planned: np.ndarray, tips: Tips | None, to_video_s: float,
         n_steps: control steps. dt: control step (s).
 
     Returns:
-        ``(targets (n_steps, 10, 3), source (n_steps, 10) int64 SOURCE_VIDEO | SOURCE_PLANNER)``.
+        ``(targets (n_steps, 10, 3), source (n_steps, 10) int64 SOURCE_VIDEO | SOURCE_PLANNER |
+        SOURCE_FILLED)``.
     """
     targets = planned.copy()
     source = np.full((n_steps, NUM_FINGERS), SOURCE_PLANNER, dtype=np.int64)
@@ -307,4 +310,18 @@ def fingertip_targets(planned: np.ndarray, tips: Tips | None, to_video_s: float,
         vt, vok = fing.sample(np.arange(n_steps) * dt + to_video_s, *tips)
         targets[vok] = vt[vok].astype(np.float32)
         source[vok] = SOURCE_VIDEO
+        source[vok & filled(np.arange(n_steps) * dt + to_video_s, *tips)] = SOURCE_FILLED
     return targets, source
+
+
+def filled(times: np.ndarray, fp_t: np.ndarray, fp_xyz: np.ndarray, fp_valid: np.ndarray
+           ) -> np.ndarray:
+    """(m, 10) bool: no valid fingertip sample within ``_FILLED_S`` of each query time."""
+    out = np.ones((len(times), NUM_FINGERS), dtype=bool)
+    for f in range(NUM_FINGERS):
+        t = fp_t[fp_valid[:, f] & np.isfinite(fp_xyz[:, f]).all(axis=1)]
+        if len(t):
+            i = np.clip(np.searchsorted(t, times), 1, max(len(t) - 1, 1))
+            near = np.minimum(np.abs(t[i - 1] - times), np.abs(t[np.minimum(i, len(t) - 1)] - times))
+            out[:, f] = near > _FILLED_S
+    return out

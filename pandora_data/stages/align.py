@@ -247,7 +247,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
         "drift_per_s": off.drift_per_s, "drift_windows": off.drift_windows,
         "episode_start_midi_s": start, "duration_s": n_steps * _DT_S, "steps": n_steps,
         "notes": int(ep.n_notes), "notes_in_midi": int(song.n_notes),
-        "fingertips_from_video": float((source == SOURCE_VIDEO).mean()),
+        "fingertips_from_video": float((source != SOURCE_PLANNER).mean()),
         "notes_fingered_from_video": float(vf.from_video.mean()) if ep.n_notes else 0.0,
         "mean_note_confidence": float(vf.confidence.mean()) if ep.n_notes else 0.0,
         "planner_cost": pl.cost, "warnings": warnings,
