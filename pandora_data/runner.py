@@ -64,22 +64,12 @@ class StageContext:
     log: Callable[[str], None] = print
     progress: ProgressFn = lambda desc, total, adv: None
 
-    def opt(self, key: str, default: Any = None) -> Any:
-        return self.options.get(key, default)
-
     def config(self, cls: type[_C]) -> _C:
         """The stage config ``cls`` (:mod:`pandora_data.config`): its defaults, overridden by the
         song's ``[songs.options]`` in the manifest, overridden by this run's options."""
         return build_config(cls, self.song.options, self.options,
                             where=[f"manifest {self.song.manifest}, song {self.song.id!r}",
                                    "command line"])
-
-    def flag(self, key: str, default: bool) -> bool:
-        """Option ``key`` as a bool: options may arrive as strings ("false", "0", "no", "off")."""
-        v = self.options.get(key, default)
-        if isinstance(v, str):
-            return v.strip().lower() in ("1", "true", "yes", "on")
-        return bool(v)
 
 
 @dataclass(frozen=True)

@@ -119,6 +119,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     plan = candidates[kept.plan]
     nominal_rep = rt.replay(plan.actions)  # the plan open loop: no closed-loop correction
     report = _report(rt, sched, plan, kept, nominal_rep)
+    report["human_fidelity"] = _fidelity(tr, plan, kept)
     _write(ctx, tr, rt, plan, kept, nominal_rep, report)
     # CPU time, not wall time: the per-core speed, whatever else the machine runs.
     cpu = time.process_time() - cpu0
@@ -126,6 +127,19 @@ def run(ctx: StageContext) -> dict[str, Any]:
     report["timings"]["cpu_s_per_music_s"] = round(
         cpu / (rt.steps * schema.CONTROL_TIMESTEP_S), 3)
     return report
+
+
+def _fidelity(tr: dict, plan, kept) -> dict[str, Any] | None:
+    """Human fingertips at their onsets and robot-vs-human while not pressing
+    (:func:`pandora_data.robot.fidelity.human_fidelity`), from the video-measured samples only;
+    None for a song with no video fingertips (the planner's are no human)."""
+    from pandora_data.robot.fidelity import human_fidelity
+
+    measured = tr["source"] == schema.FINGERTIPS_VIDEO
+    if not measured.any():
+        return None
+    return human_fidelity(tr["fingertips"], {"sim": kept.replay.fingertips,
+                                             "ik": plan.ik.achieved}, tr["kof"], measured=measured)
 
 
 def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal_rep, report: dict) -> None:

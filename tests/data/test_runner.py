@@ -110,15 +110,6 @@ def test_stage_order_and_unknown_stage() -> None:
         runner.stages_through("nope")
 
 
-def test_flag_options_accept_strings_and_bools(tmp_path: Path) -> None:
-    song = _song(tmp_path, "a")
-    opts = {"s.off": "false", "s.no": " No ", "s.on": "ON", "s.one": "1", "s.b": False}
-    ctx = StageContext(song=song, wd=SongDir.of(tmp_path, "a"), options=opts)
-    assert [ctx.flag(k, True) for k in ("s.off", "s.no", "s.b")] == [False, False, False]
-    assert ctx.flag("s.on", False) and ctx.flag("s.one", False)
-    assert ctx.flag("s.missing", True) and not ctx.flag("s.missing", False)
-
-
 def test_song_lock_waits_for_the_holder_then_takes_it(tmp_path: Path) -> None:
     """With ``lock.wait_s`` a second run waits (saying for whom) instead of skipping the song."""
     import threading
