@@ -1,36 +1,46 @@
-"""Stage runner: stage order, skip-by-hash, local/Ray executors, progress, per-song failure isolation.
+"""Stage runner: stage order, skip-by-hash, per-song failure isolation.
 
 A stage is a module in :mod:`pandora_data.stages` exposing ``STAGE = StageSpec(...)``. The runner
-hashes the files and parameters a stage declares as inputs; when a song's report for that stage
-records the same hashes and every declared output exists, the stage is skipped. The report is written
+hashes the files and parameters a stage declares as inputs, and its code (the stage's ``VERSION``
+and the source of its modules); when a song's report for that stage records the same hashes and
+every declared output exists, the stage is skipped. Where the songs run (this process, worker
+processes, Ray) is an executor's job (:mod:`pandora_data.executors`). The report is written
 last, after all outputs have been renamed into place, so it marks a finished stage.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import importlib
 import importlib.metadata
+import importlib.util
 import json
-import multiprocessing as mp
+import os
 import platform
+import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, wait
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pandora_data.errors import PandoraError
+from pandora_data.config import build_config
+from pandora_data.errors import Interrupted, PandoraError, SongBusy
+from pandora_data.executors import Executor, LocalExecutor, SongResult
 from pandora_data.manifest import Song
+from pandora_data.stages import STAGE_ORDER
 from pandora_data.workdir import SongDir, clean_temporaries, file_hash, text_hash, write_json
 
-STAGE_ORDER: tuple[str, ...] = ("fetch", "track", "calibrate", "depth", "align", "retarget")
 _VERSION_PACKAGES = ("pandora", "numpy", "mediapipe", "mujoco", "mink", "robopianist", "pretty_midi",
                      "librosa", "pyarrow", "av", "yt-dlp", "torch")
 REPORT_VERSION = 1
+MIDI_STAGES: tuple[str, ...] = ("align", "retarget")  # stages that need the song's MIDI
 _C = TypeVar("_C")
-_POLL_S = 0.2  # how often the parent refreshes progress from worker messages
+LOCK_NAME = ".lock"  # per song work dir; flock'ed while a process runs stages for the song
+_LOCK_POLL_S = 0.5  # how often a run waiting for a song's lock (option lock.wait_s) retries
 
 
 ProgressFn = Callable[[str, int | None, int], None]  # (description, total or None, advance)
@@ -54,24 +64,12 @@ class StageContext:
     log: Callable[[str], None] = print
     progress: ProgressFn = lambda desc, total, adv: None
 
-    def opt(self, key: str, default: Any = None) -> Any:
-        return self.options.get(key, default)
-
     def config(self, cls: type[_C]) -> _C:
         """The stage config ``cls`` (:mod:`pandora_data.config`): its defaults, overridden by the
         song's ``[songs.options]`` in the manifest, overridden by this run's options."""
-        from pandora_data.config import build_config
-
         return build_config(cls, self.song.options, self.options,
                             where=[f"manifest {self.song.manifest}, song {self.song.id!r}",
                                    "command line"])
-
-    def flag(self, key: str, default: bool) -> bool:
-        """Option ``key`` as a bool: options may arrive as strings ("false", "0", "no", "off")."""
-        v = self.options.get(key, default)
-        if isinstance(v, str):
-            return v.strip().lower() in ("1", "true", "yes", "on")
-        return bool(v)
 
 
 @dataclass(frozen=True)
@@ -85,6 +83,10 @@ class StageSpec:
         params: named parameters that change the output (hashed with the inputs).
         outputs: files that must exist for the stage to count as finished.
         applies: False where the stage has nothing to do for a song (e.g. track on MIDI-only).
+        version: the stage's ``VERSION``, bumped by hand when its output changes for the same
+            inputs and params; part of the skip-by-hash key.
+        code: modules whose source is the stage's algorithm (the stage module is always
+            included); their content hash is part of the key too, so an upgrade reruns the stage.
     """
 
     name: str
@@ -93,6 +95,8 @@ class StageSpec:
     outputs: Callable[[StageContext], list[Path]]
     params: Callable[[StageContext], dict[str, Any]] = lambda ctx: {}
     applies: Callable[[Song], bool] = lambda song: True
+    version: int = 1
+    code: tuple[str, ...] = ()
 
 
 def load_stage(name: str) -> StageSpec:
@@ -127,7 +131,23 @@ def _input_hashes(spec: StageSpec, ctx: StageContext) -> dict[str, Any]:
             hashes[key] = {"path": str(p), "hash": file_hash(p)}
     params = spec.params(ctx)
     hashes["params"] = {"value": params, "hash": text_hash(json.dumps(params, sort_keys=True))}
+    hashes["code"] = code_key(spec)
     return hashes
+
+
+def code_key(spec: StageSpec) -> dict[str, Any]:
+    """The stage's code in the skip-by-hash key: its VERSION and its modules' source hashes."""
+    modules = sorted({f"pandora_data.stages.{spec.name}", *spec.code})
+    sources = {m: _source_hash(m) for m in modules}
+    return {"version": spec.version, "modules": sources,
+            "hash": text_hash(json.dumps([spec.version, sources], sort_keys=True))}
+
+
+@cache
+def _source_hash(module: str) -> str | None:
+    found = importlib.util.find_spec(module)
+    origin = found.origin if found is not None else None
+    return file_hash(origin) if origin and Path(origin).is_file() else None
 
 
 def _same_inputs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
@@ -140,10 +160,21 @@ def _same_inputs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
     return h(old.get("inputs", {})) == h(new)
 
 
+def needs_midi_error(song: Song, stage: str) -> PandoraError:
+    """The one line for a video-only song asked for a stage that needs its MIDI."""
+    where = f"its [[songs]] entry in {song.manifest}" if song.manifest.endswith(".toml") else \
+        "the command (--midi PATH_OR_URL)"
+    return PandoraError(f"song {song.id!r} has no MIDI: {stage} and later stages need one; add "
+                        f"midi = \"PATH_OR_URL\" to {where} (fetch, track, calibrate, depth and "
+                        "view work without it)")
+
+
 def run_stage(name: str, ctx: StageContext, force: bool = False) -> dict[str, Any]:
     """Runs one stage for one song unless its report shows identical inputs. Returns the report."""
     spec = load_stage(name)
     wd = ctx.wd
+    if name in MIDI_STAGES and not ctx.song.has_midi:
+        raise needs_midi_error(ctx.song, name)
     if not spec.applies(ctx.song):
         report = {"stage": name, "song": ctx.song.id, "status": "not-applicable",
                   "report_version": REPORT_VERSION}
@@ -180,12 +211,57 @@ def stages_through(last: str) -> list[str]:
     return list(STAGE_ORDER[: STAGE_ORDER.index(last) + 1])
 
 
-@dataclass
-class SongResult:
-    song: str
-    ok: bool
-    reports: dict[str, dict] = field(default_factory=dict)
-    error: str = ""
+def _lock_holder(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text() or "{}")
+        return f"pid {info.get('pid', '?')} ({info.get('command', '?')})"
+    except (OSError, ValueError):
+        return "another process"
+
+
+@contextlib.contextmanager
+def song_lock(root: Path, song_id: str, wait_s: float = 0.0,
+              log: Callable[[str], None] = print) -> Iterator[None]:
+    """Holds an exclusive ``flock`` on ``root/.lock`` while a process runs a song's stages.
+
+    Two runs on one work dir would otherwise do the same work twice and delete each other's
+    temporaries. The lock file records the holder's pid and command for the message; the kernel
+    drops the lock when the holder exits, however it exits (a SIGKILL leaves no stale lock).
+
+    Args:
+        root: the song's work dir (created if missing).
+        wait_s: how long to wait for a busy lock (s); 0 fails at once.
+
+    Raises:
+        SongBusy: another process holds the lock (after ``wait_s``).
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + max(0.0, wait_s)
+        said = False
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                holder = _lock_holder(path)
+                if time.monotonic() >= deadline:
+                    raise SongBusy(
+                        f"song {song_id!r}: {root} is in use by {holder}; skipped: wait for that "
+                        "run to finish (or stop it) and re-run, or use another -w") from None
+                if not said:
+                    log(f"song {song_id}: waiting for {holder}, which holds {path}")
+                    said = True
+                time.sleep(_LOCK_POLL_S)
+        me = json.dumps({"pid": os.getpid(), "command": " ".join(
+            [Path(sys.argv[0]).name, *sys.argv[1:]])[:200]})
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, me.encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the flock
 
 
 def _run_song(song: Song, workdir: str, stages: Sequence[str], options: dict, force: bool,
@@ -204,21 +280,35 @@ def _run_song(song: Song, workdir: str, stages: Sequence[str], options: dict, fo
     ctx = StageContext(song=song, wd=SongDir.of(workdir, song.id), options=options, log=log,
                        progress=progress)
     res = SongResult(song=song.id, ok=True)
-    for st in stages:
-        if queue is not None:
-            queue.put(("stage", song.id, st, None, 0))
-        try:
-            res.reports[st] = run_stage(st, ctx, force=force)
-        except PandoraError as e:
-            res.ok, res.error = False, f"{st}: {e}"
-            break
-        except Exception as e:  # noqa: BLE001 - one song's crash must not stop the others
-            res.ok = False
-            res.error = f"{st}: internal error {type(e).__name__}: {e}"
-            tb = traceback.format_exc()
-            ctx.wd.root.mkdir(parents=True, exist_ok=True)
-            (ctx.wd.root / f"{st}.traceback.txt").write_text(tb)
-            break
+    try:
+        lock = song_lock(ctx.wd.root, song.id, float(options.get("lock.wait_s", 0.0)), log)
+        lock.__enter__()
+    except SongBusy as e:
+        res.ok, res.error = False, str(e)
+        return res
+    st = stages[0] if stages else ""
+    try:
+        for st in stages:
+            if queue is not None:
+                queue.put(("stage", song.id, st, None, 0))
+            try:
+                res.reports[st] = run_stage(st, ctx, force=force)
+            except PandoraError as e:
+                res.ok, res.error = False, f"{st}: {e}"
+                break
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except Exception as e:  # noqa: BLE001 - one song's crash must not stop the others
+                res.ok = False
+                res.error = f"{st}: internal error {type(e).__name__}: {e}"
+                tb = traceback.format_exc()
+                ctx.wd.root.mkdir(parents=True, exist_ok=True)
+                (ctx.wd.root / f"{st}.traceback.txt").write_text(tb)
+                break
+    except KeyboardInterrupt:
+        raise Interrupted(f"song {song.id}, stage {st}") from None
+    finally:
+        lock.__exit__(None, None, None)
     return res
 
 
@@ -238,42 +328,15 @@ def run_songs(
         jobs: worker processes for the local executor (1 = in this process).
         executor: "local" or "ray" (Ray tasks per song; ``options['ray.address']`` to join a cluster).
     """
-    options = dict(options or {})
-    workdir = str(workdir)
-    if executor == "ray":
-        from pandora_data.scale import run_songs_ray
+    return _executor(executor, jobs).run(songs, str(workdir), list(stages), dict(options or {}),
+                                         force, _run_song, show_progress=show_progress)
 
-        return run_songs_ray(songs, workdir, stages, options, force, _run_song,
-                             show_progress=show_progress)
-    if executor != "local":
-        raise PandoraError(f"unknown executor {executor!r}; use 'local' or 'ray'")
-    from pandora_data.progress import SongProgress
 
-    with SongProgress(len(songs), enabled=show_progress) as prog:
-        if jobs <= 1:
-            results = []
-            for s in songs:
-                prog.start_song(s.id)
-                results.append(_run_song(s, workdir, stages, options, force, prog.queue))
-                prog.drain()
-                prog.finish_song(s.id, results[-1].ok)
-            return results
-        ctx = mp.get_context("spawn")
-        mgr = ctx.Manager()
-        queue = mgr.Queue()
-        prog.queue = queue
-        by_id: dict[str, SongResult] = {}
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futs = {pool.submit(_run_song, s, workdir, list(stages), options, force, queue): s
-                    for s in songs}
-            pending = set(futs)
-            while pending:
-                done, pending = wait(pending, timeout=_POLL_S)
-                prog.drain()
-                for f in done:
-                    r = f.result()
-                    by_id[r.song] = r
-                    prog.finish_song(r.song, r.ok)
-            prog.drain()
-        mgr.shutdown()
-        return [by_id[s.id] for s in songs]
+def _executor(name: str, jobs: int) -> Executor:
+    if name == "local":
+        return LocalExecutor(jobs=jobs)
+    if name == "ray":
+        from pandora_data.scale import RayExecutor
+
+        return RayExecutor()
+    raise PandoraError(f"unknown executor {name!r}; use 'local' or 'ray'")

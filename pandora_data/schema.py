@@ -26,10 +26,22 @@ GOAL_DIM = NUM_KEYS + 1  # 88 keys + sustain.
 N_STEPS_LOOKAHEAD = 10  # RoboPianist default: goal obs holds the current step + 10 ahead.
 NUM_FINGERS = 10
 FINGERS_PER_HAND = NUM_FINGERS // 2  # thumb first: finger % FINGERS_PER_HAND == 0 is a thumb
+# RoboPianist's hand numbering: fingers 0-4 are the right hand (hand 0), 5-9 the left (hand 1).
+HAND_OF_SIDE = {"right": 0, "left": 1}
 HAND_JOINTS = 26  # robopianist ShadowHand joints_pos observable, per hand.
 HAND_ACTIONS = 22  # 20 actuators (coupled J1+J2 tendons) + forearm tx, ty, per hand.
 ACTION_DIM = 2 * HAND_ACTIONS + 1  # right hand, left hand, sustain (RoboPianist's order).
 STATE_DIM = 2 * HAND_JOINTS  # right hand joints, then left hand joints.
+
+
+def hand_fingers(hand: int) -> slice:
+    """The finger indices of ``hand`` (0 right, 1 left), thumb to little, as a slice."""
+    return slice(hand * FINGERS_PER_HAND, (hand + 1) * FINGERS_PER_HAND)
+
+
+def is_thumb(finger: int | np.ndarray) -> bool | np.ndarray:
+    """Whether RoboPianist finger index ``finger`` (0-9, or an array of them) is a thumb."""
+    return finger % FINGERS_PER_HAND == 0
 
 
 _SIDES = ("rh", "lh")  # robopianist's hand prefixes, right hand first (its action order).
@@ -114,6 +126,10 @@ class Feature:
         return d
 
 
+# observation.fingertips_source codes (the align stage's trajectory ``source``).
+FINGERTIPS_VIDEO, FINGERTIPS_PLANNER, FINGERTIPS_FILLED = 0, 1, 2
+
+
 INDEX_FEATURES: dict[str, Feature] = {
     "timestamp": Feature("float32", (), "s", "time since episode start (MIDI time)", stats=False),
     "frame_index": Feature("int64", (), "", "step within the episode", stats=False),
@@ -142,6 +158,12 @@ DATA_FEATURES: dict[str, Feature] = {
         "float32", (NUM_FINGERS, 3), "m", "human fingertip targets, piano frame",
         names={"finger": FINGER_NAMES, "axis": XYZ},
     ),
+    "observation.fingertips_source": Feature(
+        "int64", (NUM_FINGERS,), "",
+        "where observation.fingertips comes from, per finger: 0 video (tracked), "
+        "1 MIDI-only planner, 2 video gap filled by interpolation",
+        names=FINGER_NAMES, stats=False,
+    ),
     "observation.fingering": Feature(
         "float32", (NUM_FINGERS,), "", "1 where the finger should press a key at this step",
         names=FINGER_NAMES,
@@ -150,7 +172,7 @@ DATA_FEATURES: dict[str, Feature] = {
                       names=ACTION_NAMES),
     "action.nominal": Feature(
         "float32", (ACTION_DIM,), "rad|m|on",
-        "IK action from raw human targets, before press correction", names=ACTION_NAMES,
+        "open-loop IK action of the expert plan, before closed-loop correction", names=ACTION_NAMES,
     ),
 }
 

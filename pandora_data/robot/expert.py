@@ -1,5 +1,5 @@
 """The corrected expert's closed-loop controller: what it does between the planned action and
-RoboPianist's physics at every step of the replay (see :mod:`pandora_data.stages.retarget`).
+RoboPianist's physics at every step of the replay (see :mod:`pandora_data.robot.retargeter`).
 
 :class:`ClosedLoopExpert` is the ``controller`` of :func:`pandora_data.robot.env.replay`: forearm
 MPC from the measured slide state, stiffer joint servos, a press gate, online fixes from the
@@ -19,7 +19,7 @@ from pandora_data.robot.schedule import press_starts, step_before
 
 _GATE_LIFT_M = 0.03
 # Rollout length: a press led two steps ahead, its onset and the tolerance after it.
-_LOOKAHEAD_STEPS = 5
+LOOKAHEAD_STEPS = 5
 _DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
 _LOOK_DEEPER_M = 0.005
 _LOOKAHEAD_ROUNDS = 2
@@ -79,14 +79,28 @@ class ClosedLoopExpert:
     (``tracking_error``), from which the next pass learns a feed-forward (``feedforward``).
 
     With ``retarget.lookahead`` on, the step before each press it also plays the next
-    ``_LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
+    ``LOOKAHEAD_STEPS`` steps on a copy of the physics (:class:`~pandora_data.robot.sim.MjView`)
     with each of a few corrections of the pressing fingers (press deeper, aim off by the
     lateral error the plain rollout showed, press one step earlier, do not wait above a key)
     and keeps the one whose rollout plays the most onsets with the fewest wrong ones.
+
+    Args:
+        ik: the :class:`~pandora_data.robot.ik.HandsIK` the plan was solved with.
+        targets, led, clear: the plan's (T, 10, 3) targets (m), press schedule and clear mask.
+        goal: (T, 89) the goal roll. q_plan: (T, nq) the plan's IK. cmap: a :class:`ContactMap`.
+        cfg: the :class:`~pandora_data.robot.config.RetargetConfig` (gains, gate, lookahead).
+        plan_actions: (T, 45) the plan's open-loop action.
+        arm: the forearm MPC's ``(terms, servos, lo, hi)``, or None (open-loop forearms).
+        feedforward: (T, 44) learnt feed-forward added to the hand commands, or None.
+        memo: answers shared with other passes over the same plan (online IK, MPC laws).
+        corrections: a pass before's chosen corrections to start from, or None.
+        decide_at: (T,) bool, the steps whose lookahead decides (None: every step).
     """
 
-    def __init__(self, ik, targets, led, goal, q_plan, cmap, params, plan_actions,
-                 clear=None, arm=None, feedforward=None):
+    def __init__(self, ik, targets, led, goal, q_plan, cmap, cfg, plan_actions,
+                 clear=None, arm=None, feedforward=None, memo: dict | None = None,
+                 corrections: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 decide_at: np.ndarray | None = None):
         from pandora_data.robot.action import _action_map
 
         self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
@@ -95,13 +109,16 @@ class ClosedLoopExpert:
         self.plan = np.asarray(plan_actions, dtype=np.float64)
         self.mat, self.lo, self.hi = _action_map(ik.scene)
         self.cmap = cmap
+        # Answers that depend on the plan only (online IK re-solves, forearm MPC laws), shared
+        # by the rollouts and by every pass over the same plan.
+        self.memo = {} if memo is None else memo
         n = len(targets)
         self.want = q_plan @ self.mat.T
         # Per hand actuator, the gain on its last tracking error: the wrist's own (see
         # ``retarget.wrist_kp``), the others' ``joint_kp``.
-        self.kp = np.array([params["wrist_kp"] if "_A_WRJ" in name else params["joint_kp"]
+        self.kp = np.array([cfg.wrist_kp if "_A_WRJ" in name else cfg.joint_kp
                             for hand in ik.scene.actuator_names for name in hand])
-        # Learnt between passes (:func:`pandora_data.stages.retarget.learn_feedforward`), added
+        # Learnt between passes (:func:`pandora_data.robot.ilc.learn_feedforward`), added
         # to each step's hand-actuator commands.
         self.feedforward = (np.zeros((n, schema.ACTION_DIM - 1)) if feedforward is None
                             else np.asarray(feedforward, dtype=np.float64))
@@ -112,7 +129,7 @@ class ClosedLoopExpert:
         self.chosen = 0
         # Forearm MPC: (terms, servos, lo, hi) from servo_forearm, or None (open-loop plan).
         self.arm_terms, self.servos, self.arm_lo, self.arm_hi = arm if arm else (None,) * 4
-        self.gate_m = params["gate_mm"] * 1e-3
+        self.gate_m = cfg.gate_mm * 1e-3
         self.state = {
             "joint_corr": np.zeros(schema.ACTION_DIM - 1),
             "lift": np.zeros(schema.NUM_FINGERS), "deep": np.zeros(schema.NUM_FINGERS),
@@ -120,10 +137,22 @@ class ClosedLoopExpert:
             # RoboPianist resets the hands to q = 0, at rest.
             "arm": np.zeros((2, len(FOREARM_ACTIONS))) if arm else None,
         }
-        self.mod_z = np.zeros((n, schema.NUM_FINGERS))  # chosen corrections (m)
-        self.mod_y = np.zeros((n, schema.NUM_FINGERS))
-        self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
-        self.lookahead = params["lookahead"]
+        # The lookahead's chosen corrections (m, m, gate off), or a pass before's where given.
+        if corrections is None:
+            self.mod_z = np.zeros((n, schema.NUM_FINGERS))
+            self.mod_y = np.zeros((n, schema.NUM_FINGERS))
+            self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
+        else:
+            self.mod_z, self.mod_y, self.nogate = (np.array(c) for c in corrections)
+        # Steps at which the lookahead decides (None: every step).
+        self.decide_at = decide_at
+        # The last base rollout (its step, the corrections' version, per-step outcomes) and the
+        # physics at its end, for the next step's base rollout to continue (see _rollout).
+        self._window = None
+        self._shadow = None
+        self._version = 0
+        self.reused = 0
+        self.lookahead = cfg.lookahead
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
         self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)
@@ -134,41 +163,73 @@ class ClosedLoopExpert:
 
             self.view = MjView(env)
             self.sim = MjView(env, copy=True) if self.lookahead else None
+            if self.sim is not None:
+                import mujoco
+
+                self._shadow = mujoco.MjData(self.sim.model)
         if self.sim is not None and k + 1 < len(self.led):
-            self._decide(k)
+            if self.decide_at is None or self.decide_at[k]:
+                self._decide(k)
         return self._act(k, a)
 
     def observe(self, k: int, env) -> None:
         del env
         self._observe(k, self.view, record=True)
 
+    @property
+    def corrections(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lookahead's chosen corrections of this pass: (dz, dy (T, 10) m, gate off (T, 10))."""
+        return self.mod_z, self.mod_y, self.nogate
+
     def _act(self, k: int, a: np.ndarray) -> np.ndarray:
         st = self.state
         a = np.array(a, dtype=np.float64)
         a[:schema.ACTION_DIM - 1] += st["joint_corr"] + self.feedforward[k]
         if self.arm_terms is not None and st["arm"] is not None:
-            from pandora_data.robot.servo import mpc_command
-
-            end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
             for i in range(len(FOREARM_ACTIONS)):
                 h, j = divmod(i, 2)
-                a[FOREARM_ACTIONS[i]] = mpc_command(
-                    self.servos[h][j], self.arm_terms[0, k:end, i], self.arm_terms[1, k:end, i],
-                    self.arm_terms[2, k:end, i], float(self.arm_lo[h, j]),
-                    float(self.arm_hi[h, j]), *st["arm"][:, i])
+                c0, gain = self._mpc_law(k, i)
+                a[FOREARM_ACTIONS[i]] = np.clip(c0 + gain @ st["arm"][:, i],
+                                                self.arm_lo[h, j], self.arm_hi[h, j])
         lift = np.where(self.nogate[k] & (st["lift"] == _GATE_LIFT_M), 0.0, st["lift"])
         dz = lift - st["deep"] + self.mod_z[k]
         dy = st["shift"] + self.mod_y[k]
         if dz.any() or dy.any():
+            a[:schema.ACTION_DIM - 1] += self._resolve(k, dz, dy)
+            self.resolves += 1
+        a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
+        return a
+
+    def _mpc_law(self, k: int, i: int) -> tuple[float, np.ndarray]:
+        """Forearm action i's MPC law at step k (:func:`~pandora_data.robot.servo.mpc_law`)."""
+        key = ("mpc", k, i)
+        law = self.memo.get(key)
+        if law is None:
+            from pandora_data.robot.servo import mpc_law
+
+            h, j = divmod(i, 2)
+            end = min(k + _MPC_STEPS, len(self.arm_terms[0]))
+            law = mpc_law(self.servos[h][j], *(self.arm_terms[t, k:end, i] for t in range(3)))
+            self.memo[key] = law
+        return law
+
+    def _resolve(self, k: int, dz: np.ndarray, dy: np.ndarray) -> np.ndarray:
+        """Action change of step k's IK with its targets moved by dz (up) and dy (m).
+
+        The IK starts from the plan's pose of the step, so the same request always has the
+        same answer: it is solved once (rollouts and later passes ask again).
+        """
+        key = (k, dz.tobytes(), dy.tobytes())
+        out = self.memo.get(key)
+        if out is None:
             tg = self.targets[k].copy()
             tg[:, 2] += dz
             tg[:, 1] += dy
             self.ik.reset(self.q_plan[k])
             q, _ = self.ik.solve(tg, clear=None if self.clear is None else self.clear[k])
-            a[:schema.ACTION_DIM - 1] += self.mat @ (q - self.q_plan[k])
-            self.resolves += 1
-        a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
-        return a
+            out = self.mat @ (q - self.q_plan[k])
+            self.memo[key] = out
+        return out
 
     def _observe(self, k: int, view, record: bool) -> None:
         from pandora_data.piano import geometry
@@ -225,8 +286,14 @@ class ClosedLoopExpert:
                 deep[f] = _ONLINE_DEEPER_M
         st["lift"], st["shift"], st["deep"] = lift, shift, deep
 
-    def _rollout(self, k: int) -> tuple[int, list[np.ndarray], set[int], bool]:
+    def _rollout(self, k: int, base: bool = False) -> tuple[int, list[np.ndarray], set[int], bool]:
         """Plays steps k.. on the physics copy.
+
+        With ``base`` (the uncorrected rollout of each step), the window is kept, and the next
+        step's base rollout reuses it where nothing changed in between: the physics is
+        deterministic (the copy steps exactly as the environment does), so when the real step
+        k went as its rollout predicted and no correction was chosen, the rollout from k + 1
+        equals that window's last steps plus one more step.
 
         Returns:
             (onsets hit minus wrong onsets, fingertips after each step k.., the fingers that
@@ -237,27 +304,54 @@ class ClosedLoopExpert:
         saved = copy.deepcopy(self.state)
         resolves = self.resolves
         sim = self.sim
-        sim.load()
-        n = len(self.goal)
-        end = min(k + _LOOKAHEAD_STEPS, n)
-        before = sim.activation()
-        played = []
-        touched: dict[tuple[int, int], set[int]] = {}
-        tips = []
-        for s in range(k, end):
+        end = min(k + LOOKAHEAD_STEPS, len(self.goal))
+        steps = self._reuse(k) if base else None
+        if steps is None:
+            sim.load()
+            steps = []
+        for s in range(k + len(steps), end):
+            before = sim.activation()
             sim.step(self._act(s, self.plan[s]))
             self._observe(s, sim, record=False)
-            now = sim.activation()
-            new = np.nonzero(now & ~before)[0]
-            if len(new):
-                touches = self.cmap.touches(sim)
-                for key in new:
-                    played.append((s, int(key)))
-                    touched[(s, int(key))] = {f for kk, f in touches if kk == key}
-            before = now
-            tips.append(sim.tips())
+            new = np.nonzero(sim.activation() & ~before)[0]
+            touches = self.cmap.touches(sim) if len(new) else []
+            played = [(s, int(key), {f for kk, f in touches if kk == key}) for key in new]
+            snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state))
+            steps.append((played, sim.tips(), snap))
+        if base:
+            import mujoco
+
+            mujoco.mj_copyData(self._shadow, sim.model, sim.data)
+            self._window = (k, self._version, steps)
         self.state = saved
         self.resolves = resolves
+        return self._score(k, end, steps)
+
+    def _reuse(self, k: int) -> list | None:
+        """The last base window's steps from k on, with the copy at its end, if still valid."""
+        if self._window is None:
+            return None
+        start, version, steps = self._window
+        if start != k - 1 or version != self._version or len(steps) < 2:
+            return None
+        qpos, qvel, state = steps[0][2]
+        data = self.view.data
+        if not (np.array_equal(qpos, data.qpos) and np.array_equal(qvel, data.qvel)
+                and _same_state(state, self.state)):
+            return None
+        import copy
+
+        import mujoco
+
+        mujoco.mj_copyData(self.sim.data, self.sim.model, self._shadow)
+        self.state = copy.deepcopy(steps[-1][2][2])
+        self.reused += 1
+        return steps[1:]
+
+    def _score(self, k: int, end: int, steps: list) -> tuple[int, list[np.ndarray], set[int], bool]:
+        played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
+        touched = {(ps, pk): fs for step in steps for ps, pk, fs in step[0]}
+        tips = [step[1] for step in steps]
         tol = ONSET_TOLERANCE_STEPS
         hits = goals = 0
         for t, key in np.argwhere(self.goal_onsets[k + 1:max(end - tol, k + 1)]):
@@ -267,7 +361,7 @@ class ClosedLoopExpert:
         wrong = [(ps, pk) for ps, pk in played
                  if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
         culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
-        tips += [tips[-1]] * (_LOOKAHEAD_STEPS - len(tips))
+        tips += [tips[-1]] * (LOOKAHEAD_STEPS - len(tips))
         return hits - len(wrong), tips, culprits, hits == goals and not wrong
 
     def _decide(self, k: int) -> None:
@@ -275,7 +369,7 @@ class ClosedLoopExpert:
         from pandora_data.piano import geometry
 
         g = geometry()
-        base, tips, culprits, perfect = self._rollout(k)
+        base, tips, culprits, perfect = self._rollout(k, base=True)
         if perfect:
             return
         starting = set()
@@ -295,7 +389,7 @@ class ClosedLoopExpert:
         # let go: its onset has been scored already).
         lift = np.array(sorted(culprits - starting), dtype=np.int64)
         if len(lift):
-            span = slice(k, min(k + _LOOKAHEAD_STEPS - 1, len(self.led)))
+            span = slice(k, min(k + LOOKAHEAD_STEPS - 1, len(self.led)))
 
             def lift_off(span=span, lift=lift):
                 self.mod_z[span, lift] += _LOOK_LIFT_M
@@ -317,6 +411,7 @@ class ClosedLoopExpert:
             best_fn()
             todo.remove(best_fn)
             self.chosen += 1
+            self._version += 1
 
     def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
         """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""
@@ -337,3 +432,12 @@ class ClosedLoopExpert:
             self.nogate[span, fingers] = True
 
         return [deeper, aim, earlier, no_wait]
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    """Whether two controller states (dicts of arrays or None) are identical."""
+    for key, va in a.items():
+        vb = b[key]
+        if (va is None) != (vb is None) or (va is not None and not np.array_equal(va, vb)):
+            return False
+    return True

@@ -15,7 +15,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.music import corpus
 from pandora_data.music.midi import load_midi
 from pandora_data.piano import HIGHEST_PITCH, LOWEST_PITCH
-from pandora_data.stages.fetch import fetch_midi
+from pandora_data.sources import fetch_midi
 
 _CHORALE = "music21:bach/bwv66.6"
 _CHORALE_QL = 36.0  # crotchets written in bwv66.6

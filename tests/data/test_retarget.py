@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pretty_midi
 import pytest
@@ -47,7 +49,11 @@ def test_stage_writes_episode_and_report(song_dir):
         assert ep[name].shape == (n, *f.shape), name
         assert np.isfinite(ep[name].astype(np.float64)).all(), name
     for key in ("replay", "nominal_replay"):
-        assert set(report[key]) >= {"precision", "recall", "f1", "onset_f1"}
+        assert set(report[key]) >= {"precision", "recall", "f1", "onset_f1", "coverage"}
+        assert 0.0 <= report[key]["coverage"] <= 1.0
+    _, meta = tables.read_table(song_dir.episode)
+    assert meta["replay"] == report["replay"]  # the episode carries its figures (for info)
+    assert report["plan"] in ("configured", "held")
     assert set(report["ik_error_mm"]) == {"median", "p95"}
     assert report["ik_error_mm"]["median"] < 2.0
     assert report["correction_passes"] <= 1
@@ -55,10 +61,13 @@ def test_stage_writes_episode_and_report(song_dir):
     assert kept["missed"] == report["onsets"] - report["onsets_hit"]
     assert kept["onset_f1"] == report["replay"]["onset_f1"]
     assert report["presses_dropped"] >= 0
-    # Pressing at depth on the key beats the raw surface-touching nominal, and plays the scale.
+    # The closed-loop expert plays the scale, at least as well as its plan open loop (the
+    # nominal), and holds most of its notes.
     assert report["replay"]["onset_f1"] >= 0.8
     assert report["replay"]["onset_f1"] >= report["nominal_replay"]["onset_f1"]
+    assert report["replay"]["coverage"] >= 0.6
     assert not np.array_equal(ep["action"], ep["action.nominal"])
+    assert (ep["observation.fingertips_source"] == schema.FINGERTIPS_PLANNER).all()
     extra, _ = tables.read_table(song_dir.root / "retarget_extra.parquet")
     assert extra["targets"].shape == (n, 10, 3)
     # The recorded action is the closed-loop expert's applied command: open loop it replays the
@@ -83,7 +92,7 @@ def test_bad_trajectory_is_one_clear_error(song_dir):
 
 def test_release_for_jumps_frees_the_hand_before_a_leap():
     from pandora_data.piano import pitch_to_key
-    from pandora_data.stages.retarget import release_for_jumps
+    from pandora_data.robot.plan import release_for_jumps
 
     led = np.full((30, 10), -1)
     bass, chord, near = pitch_to_key(36), pitch_to_key(55), pitch_to_key(38)
@@ -112,8 +121,7 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
 def test_servo_forearm_moves_during_free_time_and_arrives():
     """A 15 cm leap of the left forearm between two presses: commanded early, there on time."""
     from pandora_data.robot.scene import hands_scene
-    from pandora_data.robot.servo import forearm_servos
-    from pandora_data.stages.retarget import servo_forearm
+    from pandora_data.robot.servo import forearm_servos, servo_forearm
 
     t_len, nq = 40, 52
     q = np.zeros((t_len, nq))
@@ -138,7 +146,7 @@ def test_servo_forearm_moves_during_free_time_and_arrives():
 
 def test_hand_over_gives_the_thumb_a_note_and_rolls_a_chord_it_cannot():
     from pandora_data.piano import geometry
-    from pandora_data.stages.retarget import hand_over
+    from pandora_data.robot.plan import hand_over
 
     g = geometry()
     t_len = 20
@@ -159,7 +167,7 @@ def test_hand_over_gives_the_thumb_a_note_and_rolls_a_chord_it_cannot():
 
 
 def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
-    from pandora_data.stages.retarget import _APPROACH_STEPS, _shape_ahead
+    from pandora_data.robot.plan import APPROACH_STEPS, shape_ahead
 
     t_len = 12
     targets = np.zeros((t_len, 10, 3))
@@ -167,8 +175,8 @@ def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
     targets[8:, 5:, 1] = -0.30  # the human's left hand gets to the new position at step 8
     led = np.full((t_len, 10), -1)
     led[7:10, 9] = 18  # pinky press, led one step before that onset
-    _shape_ahead(targets, led, base=1)
-    lo = 7 - _APPROACH_STEPS
+    shape_ahead(targets, led, base=1)
+    lo = 7 - APPROACH_STEPS
     assert np.allclose(targets[lo:8, 5:9, 1], -0.30)  # the other fingers go along
     assert np.allclose(targets[:lo, 5:9, 1], -0.05)
     assert np.allclose(targets[:, :5, 1], 0.0)  # the right hand is untouched
@@ -176,7 +184,7 @@ def test_shape_ahead_moves_the_hovering_fingers_with_the_approach():
 
 def test_learn_feedforward_learns_only_where_the_hand_plays():
     from pandora_data.robot.action import FOREARM_ACTIONS
-    from pandora_data.stages.retarget import learn_feedforward
+    from pandora_data.robot.ilc import learn_feedforward
 
     n = 6
     err = np.ones((n, 44))
@@ -193,3 +201,85 @@ def test_learn_feedforward_learns_only_where_the_hand_plays():
     assert not ff[:, FOREARM_ACTIONS].any()  # the forearms are the MPC's
     again = learn_feedforward(ff, -err, led, guided, 0.5)  # errors accumulate (and cancel)
     assert not again.any()
+
+
+def test_lead_schedule_leads_the_press_and_keeps_the_release():
+    """A key commanded up at step t is already up after it: a press led by a step must not be
+    released a step early too (twinkle lost 25 of 34 notes' last step that way)."""
+    from pandora_data.robot.plan import lead_schedule
+
+    kof = np.full((12, 10), -1)
+    kof[3:7, 1] = 40  # a note on steps 3-6 ...
+    kof[8:10, 1] = 40  # ... re-struck after the goal's one-step gap
+    kof[4:9, 6] = 20  # another finger's held note
+    out = lead_schedule(kof, lead=1, hold=0)
+    assert (np.nonzero(out[:, 6] == 20)[0] == np.arange(3, 9)).all()  # led onset, same release
+    # The re-strike keeps a one-step gap before its led press, where the finger lifts.
+    assert out[2:6, 1].tolist() == [40] * 4 and out[6, 1] == -1 and out[7:10, 1].tolist() == [40] * 3
+    held = lead_schedule(kof, lead=0, hold=1)
+    assert (np.nonzero(held[:, 6] == 20)[0] == np.arange(4, 10)).all()  # held one step past
+    # The held plan's defaults keep a press to its goal release (key up after the step); only a
+    # re-strike gives up the step before its led re-press.
+    from pandora_data.robot.config import RetargetConfig
+
+    cfg = RetargetConfig()
+    held_plan = lead_schedule(kof, cfg.lead_steps, cfg.held_hold_steps)
+    assert (held_plan[4:9, 6] == 20).all() and (held_plan[3:6, 1] == 40).all()
+    # The old behaviour (the whole press shifted) is hold = -lead.
+    shifted = np.full_like(kof, -1)
+    shifted[:-1] = kof[1:]
+    assert (lead_schedule(kof, lead=1) == shifted).all()
+
+
+def test_retarget_config_parses_validates_and_has_one_home_for_defaults():
+    from pandora_data.config import build_config, config_params
+    from pandora_data.robot.config import RetargetConfig
+    from pandora_data.robot.ik import IKOptions
+
+    cfg = build_config(RetargetConfig, {"retarget.press_depth_m": "0.009",
+                                        "retarget.lookahead": "off",
+                                        "retarget.correction_passes": 2.0, "other.x": 1})
+    assert (cfg.press_depth_m, cfg.lookahead, cfg.correction_passes) == (0.009, False, 2)
+    assert build_config(RetargetConfig, {"retarget.lead_depth_m": "none"}).lead_depth_m is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.press_depth_m = 0.02
+    for bad in ({"retarget.press_deph_m": 0.01}, {"retarget.press_depth_m": "deep"},
+                {"retarget.press_depth_m": 0.5}, {"retarget.correction_passes": 1.5}):
+        with pytest.raises(PandoraError, match="retarget"):
+            build_config(RetargetConfig, bad)
+    assert config_params(cfg)["press_depth_m"] == 0.009
+    # One home: the IK's defaults are the config's.
+    base = RetargetConfig()
+    assert IKOptions().clearance_m == base.clearance_m
+    assert IKOptions().min_hand_gap_m == base.min_hand_gap_m
+
+
+def test_later_passes_decide_again_only_around_missed_and_wrong_onsets():
+    from pandora_data.robot.expert import LOOKAHEAD_STEPS
+    from pandora_data.robot.retargeter import _trouble
+
+    n = 40
+    goal = np.zeros((n, 89))
+    goal[10:14, 40] = 1  # played
+    goal[25:28, 50] = 1  # missed
+    keys = np.zeros((n, 88), dtype=bool)
+    keys[10:14, 40] = True
+    keys[33:35, 60] = True  # a wrong key
+    decide, keep = _trouble(keys, goal)
+    assert decide[25 - LOOKAHEAD_STEPS:25].all() and decide[33 - LOOKAHEAD_STEPS:33].all()
+    assert not decide[:25 - LOOKAHEAD_STEPS].any() and not decide[25:33 - LOOKAHEAD_STEPS].any()
+    assert keep[:25 - LOOKAHEAD_STEPS].all() and not keep[25 - LOOKAHEAD_STEPS:30].any()
+
+
+def test_the_kept_pass_holds_its_notes_without_losing_onsets_or_adding_wrong_ones():
+    from pandora_data.robot.retargeter import better_pass
+
+    def m(onset, f1, wrong=3):
+        return {"onset_f1": onset, "f1": f1, "onsets_wrong": wrong}
+
+    kept = m(0.90, 0.60)
+    assert better_pass(m(0.895, 0.70), kept, 0.90)  # a hair fewer onsets, notes held longer
+    assert not better_pass(m(0.87, 0.80), kept, 0.90)  # clearly fewer onsets
+    assert not better_pass(m(0.90, 0.70, wrong=5), kept, 0.90)  # held longer with stray notes
+    assert better_pass(m(0.93, 0.50), kept, 0.93)  # clearly more onsets
+    assert not better_pass(m(0.90, 0.59), kept, 0.90)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -21,14 +22,14 @@ def _src(ctx: StageContext) -> Path:
 
 def _run(ctx: StageContext) -> dict:
     CALLS.append(ctx.song.id)
-    if ctx.opt("fail_song") == ctx.song.id:
+    if ctx.options.get("fail_song") == ctx.song.id:
         raise StageError(f"song {ctx.song.id}: no hands found in the video")
-    if ctx.opt("crash") == ctx.song.id:
+    if ctx.options.get("crash") == ctx.song.id:
         raise ZeroDivisionError("boom")
     out = ctx.wd.root / "out.txt"
     with atomic_path(out) as tmp:
         tmp.write_text(_src(ctx).read_text().upper())
-        if ctx.opt("interrupt"):
+        if ctx.options.get("interrupt"):
             raise KeyboardInterrupt
     return {"chars": len(out.read_text())}
 
@@ -109,10 +110,54 @@ def test_stage_order_and_unknown_stage() -> None:
         runner.stages_through("nope")
 
 
-def test_flag_options_accept_strings_and_bools(tmp_path: Path) -> None:
-    song = _song(tmp_path, "a")
-    opts = {"s.off": "false", "s.no": " No ", "s.on": "ON", "s.one": "1", "s.b": False}
-    ctx = StageContext(song=song, wd=SongDir.of(tmp_path, "a"), options=opts)
-    assert [ctx.flag(k, True) for k in ("s.off", "s.no", "s.b")] == [False, False, False]
-    assert ctx.flag("s.on", False) and ctx.flag("s.one", False)
-    assert ctx.flag("s.missing", True) and not ctx.flag("s.missing", False)
+def test_song_lock_waits_for_the_holder_then_takes_it(tmp_path: Path) -> None:
+    """With ``lock.wait_s`` a second run waits (saying for whom) instead of skipping the song."""
+    import threading
+    import time
+
+    from pandora_data.errors import SongBusy
+
+    lines: list[str] = []
+    held = threading.Event()
+    release = threading.Event()
+
+    def holder() -> None:
+        with runner.song_lock(tmp_path / "s", "s"):
+            held.set()
+            release.wait(5)
+
+    th = threading.Thread(target=holder)
+    th.start()
+    held.wait(5)
+    with pytest.raises(SongBusy, match=r"in use by pid \d+"):
+        with runner.song_lock(tmp_path / "s", "s", wait_s=0.0):
+            pass
+    threading.Timer(0.3, release.set).start()
+    t0 = time.monotonic()
+    with runner.song_lock(tmp_path / "s", "s", wait_s=10.0, log=lines.append):
+        waited = time.monotonic() - t0
+    th.join()
+    assert 0.2 < waited < 5 and lines and "waiting for pid" in lines[0]
+
+
+def test_a_new_stage_version_or_changed_code_reruns_the_stage(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    s = _song(tmp_path, "a")
+    ctx = StageContext(song=s, wd=SongDir.of(tmp_path / "w", "a"))
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    monkeypatch.setattr(runner, "load_stage", lambda name: dataclasses.replace(SPEC, version=2))
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    # The same version with an edited algorithm module: its source hash changes the key.
+    mod = tmp_path / "algo_mod.py"
+    mod.write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = dataclasses.replace(SPEC, version=2, code=("algo_mod",))
+    monkeypatch.setattr(runner, "load_stage", lambda name: spec)
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    mod.write_text("X = 2\n")
+    runner._source_hash.cache_clear()
+    assert runner.run_stage("fetch", ctx)["skipped"] is False

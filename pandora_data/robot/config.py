@@ -1,0 +1,131 @@
+"""The retarget stage's options, one frozen and validated dataclass (:class:`RetargetConfig`).
+
+Every knob of the retargeting (plan, IK, closed-loop expert, learning passes) has its default and
+unit here and nowhere else. It is registered as the ``retarget`` stage config
+(:mod:`pandora_data.config`): ``retarget.<field>`` in a manifest's ``[songs.options]`` or on the
+command line (``--set retarget.press_depth_m=0.0097``) sets a field, and the built config is what
+the runner hashes as the stage's params.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pandora_data.config import stage_config
+
+# The defaults with one home (the IK's :class:`~pandora_data.robot.ik.IKOptions` and the MIDI-only
+# planner use these too).
+DEFAULT_PRESS_DEPTH_M = 0.01  # white-key travel is 10 mm at its front edge
+DEFAULT_CLEARANCE_M = 0.03  # hovering fingertips this far above the keys under them
+MIN_HAND_GAP_M = 0.155  # forearm-to-forearm y distance; the forearm meshes are ~15 cm wide
+
+
+@stage_config("retarget")
+@dataclass(frozen=True)
+class RetargetConfig:
+    """Options of the retarget stage (``retarget.<name>`` in a manifest or on the command line).
+
+    Attributes:
+        press_depth_m: how far below the key top a pressing fingertip is aimed (m).
+        clearance_m: hovering fingertips stay this far above the keys under them (m).
+        correction_passes: closed-loop passes after the first, with learnt feed-forward (count).
+            Each costs a closed-loop replay. Nocturne, onset F1 of the kept pass averaged over
+            press depths 9.7/10/10.3 mm: 0.865 (none), 0.904 (4), 0.905 (7).
+        ilc_gain: learning gain on the last pass's tracking errors (1). Nocturne (4 passes): 0.888
+            with the errors of every step, 0.896 at 0.8, 0.882 with the errors a step ahead.
+        hand_scale: robot / human hand size ratio applied to the human fingertips (1).
+        lead_steps: a press is commanded this many control steps before its goal onset (steps).
+        hold_steps: a press is held this many control steps past its goal release (steps): a key
+            commanded up at step t is already up after step t.
+        lead_depth_m: depth below the key top of a press's led steps, before its goal onset
+            (m; < 0: above the top):
+            a key is sounded only near the bottom of its travel, so a finger this deep is on its
+            key without sounding it early. None: the press depth.
+        hold_near_m: a hold is extended by ``hold_steps`` only where the hand's next onset in
+            that time lies this close (y) to the held key (m); None: always.
+        held_plan: also play, in a first closed-loop pass, a plan that holds every note to its goal
+            release (``held_hold_steps``, ``held_lead_depth_m`` in place of ``hold_steps`` and
+            ``lead_depth_m``); the learning passes continue the better plan. Twinkle, first pass:
+            per-step F1 0.737 with today's schedule, 0.889 held; nocturne loses onsets held.
+        held_hold_steps, held_lead_depth_m, held_jump_m: that plan's hold (steps), led depth (m)
+            and leap distance (m; ``jump_m``).
+        min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
+        hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
+        transport_speed: forearm travel speed the press schedule leaves time for (m/s).
+        jump_m: a hand's next onset this far (y, m) from a key it holds is a leap: the hold is
+            cut for the forearm's travel (``transport_speed``).
+        drop_mm: a press whose IK error stays above this is dropped or handed over (mm).
+        gate_mm: a finger this far (y) from its key when it should come down waits above (mm).
+            Nocturne onset F1: 0.79-0.81 at 8 and 14 mm against 0.838 at 11.
+        forearm_mpc: re-plan the forearm commands from the measured slides every step.
+        joint_kp: gain on the last step's tracking error of the hand joints (1). Nocturne
+            before the lookahead: 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0).
+        wrist_kp: the wrist's gain on its tracking error (1). Its servo is weak (kp 8 N m/rad):
+            nocturne 0.839 at 0.3, 0.865 at 0.8.
+        lookahead: before each press, play the next steps on a copy of the physics with a few
+            corrections and keep the best.
+        relook_all: every pass's lookahead decides at every step. Off, a pass after the first
+            keeps the corrections of the pass before and decides only where that pass missed or
+            sounded a wrong onset: cheaper, but on nocturne (hold_steps 0) the learning passes
+            then went 0.839 -> 0.824 -> 0.823 onset F1 with wrong onsets 9 -> 20 -> 26.
+        patience: stop the passes once this many in a row did not beat the best (count; the
+            default, as many as there are passes, never stops early). Nocturne at 10.3 mm with
+            2 stopped after two learning passes worse than the first and kept 0.871 onset F1;
+            with 1, at 9.7 / 10.3 mm it kept 0.847 / 0.871 (0.881 at 9.7 mm with all passes).
+    """
+
+    press_depth_m: float = DEFAULT_PRESS_DEPTH_M
+    clearance_m: float = DEFAULT_CLEARANCE_M
+    correction_passes: int = 4
+    ilc_gain: float = 0.5
+    hand_scale: float = 1.0
+    lead_steps: int = 1
+    hold_steps: int = -1
+    lead_depth_m: float | None = None
+    hold_near_m: float | None = None
+    held_plan: bool = True
+    held_hold_steps: int = 1
+    held_lead_depth_m: float | None = -0.005
+    held_jump_m: float = 0.12
+    min_hand_gap_m: float = MIN_HAND_GAP_M
+    hover_weight: float = 0.2
+    transport_speed: float = 0.6
+    jump_m: float = 0.06
+    drop_mm: float = 8.0
+    gate_mm: float = 11.0
+    forearm_mpc: bool = True
+    joint_kp: float = 0.3
+    wrist_kp: float = 0.8
+    lookahead: bool = True
+    relook_all: bool = True
+    patience: int = 4
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first option out of its range."""
+        checks = {            "press_depth_m": 0.0 <= self.press_depth_m <= 0.03,
+            "clearance_m": 0.0 <= self.clearance_m <= 0.1,
+            "correction_passes": 0 <= self.correction_passes <= 50,
+            "ilc_gain": 0.0 <= self.ilc_gain <= 2.0,
+            "patience": self.patience >= 1,
+            "hand_scale": 0.5 <= self.hand_scale <= 2.0,
+            "lead_steps": 0 <= self.lead_steps <= 5,
+            "hold_steps": -5 <= self.hold_steps <= 5,
+            "lead_depth_m": self.lead_depth_m is None or -0.03 <= self.lead_depth_m <= 0.03,
+            "hold_near_m": self.hold_near_m is None or self.hold_near_m >= 0.0,
+            "held_hold_steps": -5 <= self.held_hold_steps <= 5,
+            "held_jump_m": self.held_jump_m >= 0.0,
+            "held_lead_depth_m": self.held_lead_depth_m is None
+            or -0.03 <= self.held_lead_depth_m <= 0.03,
+            "min_hand_gap_m": 0.0 <= self.min_hand_gap_m <= 0.5,
+            "hover_weight": 0.0 <= self.hover_weight <= 10.0,
+            "transport_speed": self.transport_speed >= 0.0,
+            "drop_mm": self.drop_mm >= 0.0,
+            "jump_m": self.jump_m >= 0.0,
+            "gate_mm": self.gate_mm >= 0.0,
+            "joint_kp": 0.0 <= self.joint_kp <= 5.0,
+            "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"retarget.{bad[0]} = {getattr(self, bad[0])!r} is out of range; "
+                             "see RetargetConfig in pandora_data/robot/config.py")
