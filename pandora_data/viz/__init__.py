@@ -207,6 +207,26 @@ def _log_all(rec_raw: Any, song: Song, wd: SongDir, max_frames: int | None,
 
     # 3D panel.
     counts["keys_3d"] = scene3d.log_keyboard(rec, clock, key_colors)
+    _log_human(rec, clock, fingertips, plan, n_steps, max_frames, counts)
+    _log_robot(rec, clock, robot, n_steps, counts)
+    _log_music(rec, clock, notes, played, goal, robot, n_steps, counts)
+    if len(rec.paths) <= 1 and not counts.get("video_frames"):
+        raise PandoraError(f"view: {wd.root} holds nothing to show yet; run `pandora-data build` "
+                           f"for song {song.id!r} first")
+    pitches = ((int(notes.pitch.min()), int(notes.pitch.max())) if notes is not None
+               and len(notes.pitch) else (piano.LOWEST_PITCH, piano.HIGHEST_PITCH))
+    rate = schema.CONTROL_RATE_HZ
+    if clock.frame_time is not None and len(clock.frame_time) > 1:
+        rate = 1.0 / float(np.median(np.diff(clock.frame_time)))
+    rec_raw.send_blueprint(layout.blueprint(rec.paths, roll_start_s=clock.shift_s,
+                                            roll_pitches=pitches, frame_rate_hz=rate))
+    counts["entities"] = sorted(rec.paths)
+    return counts
+
+
+def _log_human(rec: Any, clock: Clock, fingertips: Any, plan: Any, n_steps: int,
+               max_frames: int | None, counts: dict[str, Any]) -> None:
+    """The human fingertips (the video's per frame, else the plan's per step) and their heights."""
     human = f"{scene3d.SCENE}/human/fingertips"
     if fingertips is not None:
         keep = (np.ones(len(fingertips.frame_index), bool) if max_frames is None
@@ -227,26 +247,34 @@ def _log_all(rec_raw: Any, song: Song, wd: SongDir, max_frames: int | None,
                                                       scene3d.FINGERTIP_RADIUS_M)
         series.log_finger_series(rec, f"{series.PLOTS}/height/human", clock.at_steps,
                                  series.heights(pts))
-    if robot is not None and n_steps:
-        r = f"{scene3d.SCENE}/robot"
-        sim = robot.sim_fingertips[:n_steps]
-        scene3d.log_fingertips(rec, f"{r}/fingertips", clock.at_steps, sim, None,
-                               scene3d.FINGERTIP_RADIUS_M, colors=np.array(style.ROBOT_RGB))
-        scene3d.log_fingertips(rec, f"{r}/targets", clock.at_steps, robot.targets[:n_steps],
-                               None, scene3d.TARGET_RADIUS_M, colors=np.array(_TARGETS_RGB),
-                               trail=False)
-        scene3d.log_fingertips(rec, f"{r}/ik_fingertips", clock.at_steps,
-                               robot.ik_fingertips[:n_steps], None, scene3d.TARGET_RADIUS_M,
-                               trail=False)
-        counts["robot_parts"] = scene3d.log_robot_hands(rec, clock, robot.sim_joints[:n_steps])
-        series.log_finger_series(rec, f"{series.PLOTS}/height/robot", clock.at_steps,
-                                 series.heights(sim))
-        series.log_finger_series(rec, f"{series.PLOTS}/ik_error_mm", clock.at_steps,
-                                 series.to_mm(robot.ik_error_m[:n_steps]))
-        series.log_finger_series(rec, f"{series.PLOTS}/tracking_error_mm", clock.at_steps,
-                                 series.to_mm(robot.tracking_error_m[:n_steps]))
 
-    # Music.
+
+def _log_robot(rec: Any, clock: Clock, robot: Any, n_steps: int, counts: dict[str, Any]) -> None:
+    """The replay's fingertips, IK targets and fingertips, posed hands, heights and errors."""
+    if robot is None or not n_steps:
+        return
+    r = f"{scene3d.SCENE}/robot"
+    sim = robot.sim_fingertips[:n_steps]
+    scene3d.log_fingertips(rec, f"{r}/fingertips", clock.at_steps, sim, None,
+                           scene3d.FINGERTIP_RADIUS_M, colors=np.array(style.ROBOT_RGB))
+    scene3d.log_fingertips(rec, f"{r}/targets", clock.at_steps, robot.targets[:n_steps],
+                           None, scene3d.TARGET_RADIUS_M, colors=np.array(_TARGETS_RGB),
+                           trail=False)
+    scene3d.log_fingertips(rec, f"{r}/ik_fingertips", clock.at_steps,
+                           robot.ik_fingertips[:n_steps], None, scene3d.TARGET_RADIUS_M,
+                           trail=False)
+    counts["robot_parts"] = scene3d.log_robot_hands(rec, clock, robot.sim_joints[:n_steps])
+    series.log_finger_series(rec, f"{series.PLOTS}/height/robot", clock.at_steps,
+                             series.heights(sim))
+    series.log_finger_series(rec, f"{series.PLOTS}/ik_error_mm", clock.at_steps,
+                             series.to_mm(robot.ik_error_m[:n_steps]))
+    series.log_finger_series(rec, f"{series.PLOTS}/tracking_error_mm", clock.at_steps,
+                             series.to_mm(robot.tracking_error_m[:n_steps]))
+
+
+def _log_music(rec: Any, clock: Clock, notes: Any, played: np.ndarray | None,
+               goal: np.ndarray | None, robot: Any, n_steps: int, counts: dict[str, Any]) -> None:
+    """Notes, played keys, the cursor, the scores (F1 per step, sustain)."""
     if notes is not None:
         counts["notes"] = music.log_notes(rec, clock, notes)
     if played is not None and n_steps:
@@ -260,15 +288,3 @@ def _log_all(rec_raw: Any, song: Song, wd: SongDir, max_frames: int | None,
             series.log_series(rec, f"{series.PLOTS}/sustain", clock.at_steps,
                               goal[:, schema.NUM_KEYS:schema.NUM_KEYS + 1], ["sustain (goal)"],
                               [(200, 160, 255)])
-    if len(rec.paths) <= 1 and not counts.get("video_frames"):
-        raise PandoraError(f"view: {wd.root} holds nothing to show yet; run `pandora-data build` "
-                           f"for song {song.id!r} first")
-    pitches = ((int(notes.pitch.min()), int(notes.pitch.max())) if notes is not None
-               and len(notes.pitch) else (piano.LOWEST_PITCH, piano.HIGHEST_PITCH))
-    rate = schema.CONTROL_RATE_HZ
-    if clock.frame_time is not None and len(clock.frame_time) > 1:
-        rate = 1.0 / float(np.median(np.diff(clock.frame_time)))
-    rec_raw.send_blueprint(layout.blueprint(rec.paths, roll_start_s=clock.shift_s,
-                                            roll_pitches=pitches, frame_rate_hz=rate))
-    counts["entities"] = sorted(rec.paths)
-    return counts

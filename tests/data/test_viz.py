@@ -306,6 +306,9 @@ def test_viewer_executable_is_the_environments():
     assert exe.name == "rerun" and os.access(exe, os.X_OK)
 
 
+_PORT_CLOSE_S = 5.0
+
+
 def test_serve_binds_loopback_and_prints_the_address(demo_workdir):
     songs, root = demo_workdir
     counts = viz.log_song(songs[0], SongDir.of(root, songs[0].id), serve=True, max_frames=20,
@@ -320,8 +323,16 @@ def test_serve_binds_loopback_and_prints_the_address(demo_workdir):
         viewer.stop()
     assert viewer.process.poll() is not None
     port = int(url.split(":")[2].split("/")[0])
-    with socket.socket() as s:  # the server itself is gone, not only the venv's wrapper script
-        assert s.connect_ex((live.LOOPBACK, port)) != 0
+    # The server itself goes, not only the venv's wrapper script (the binary had the same SIGTERM
+    # and may take a moment to close its socket on a loaded machine).
+    deadline = time.monotonic() + _PORT_CLOSE_S
+    while True:
+        with socket.socket() as s:
+            open_ = s.connect_ex((live.LOOPBACK, port)) == 0
+        if not open_ or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert not open_
 
 
 def test_read_robot_names_a_missing_column(tmp_path):
