@@ -329,6 +329,28 @@ def validate(root: Path | str) -> list[str]:
         recomputed = RunningStats(stats_shapes(features))
     except (KeyError, TypeError, ValueError):
         return problems
+    p, stats_ok, total_rows = _check_data_files(root, by_file, features, task_ids, float(fps),
+                                                recomputed)
+    problems += p
+    if total_rows != info.get("total_frames"):
+        problems.append(f"{INFO_PATH}: total_frames is {info.get('total_frames')}, the data "
+                        f"files hold {total_rows} rows")
+    if stats is not None and stats_ok:
+        problems += _check_stats(stats, recomputed, features, total_rows)
+    elif stats is not None:
+        problems.append(f"{STATS_PATH}: not checked, fix the data file problems first")
+    return problems
+
+
+def _check_data_files(root: Path, by_file: dict[str, list[dict]], features: dict,
+                      task_ids: dict[str, int], fps: float, recomputed: RunningStats
+                      ) -> tuple[list[str], bool, int]:
+    """Reads each data file once: its schema, its rows, and (episode by episode) the stats.
+
+    Returns:
+        (problems, whether ``recomputed`` saw every row so the stats can be compared, rows read).
+    """
+    problems: list[str] = []
     stats_ok, total_rows = True, 0
     for rel, file_eps in by_file.items():
         path = root / rel
@@ -352,7 +374,7 @@ def validate(root: Path | str) -> list[str]:
         if not data:
             stats_ok = False
             continue
-        problems += _check_file_rows(rel, data, file_eps, task_ids, float(fps))
+        problems += _check_file_rows(rel, data, file_eps, task_ids, fps)
         finite = all(np.isfinite(v).all() for v in data.values()
                      if np.issubdtype(v.dtype, np.floating))
         if schema_problems or not finite or any(n not in data for n in recomputed.count):
@@ -364,14 +386,7 @@ def validate(root: Path | str) -> list[str]:
                 k = e["dataset_to_index"] - e["dataset_from_index"]
                 recomputed.update({n: data[n][start:start + k] for n in recomputed.count})
                 start += k
-    if total_rows != info.get("total_frames"):
-        problems.append(f"{INFO_PATH}: total_frames is {info.get('total_frames')}, the data "
-                        f"files hold {total_rows} rows")
-    if stats is not None and stats_ok:
-        problems += _check_stats(stats, recomputed, features, total_rows)
-    elif stats is not None:
-        problems.append(f"{STATS_PATH}: not checked, fix the data file problems first")
-    return problems
+    return problems, stats_ok, total_rows
 
 
 def info(root: Path | str) -> dict:
