@@ -57,8 +57,14 @@ _interop:
 lint: setup
 	$(VENV)/ruff check .
 
+# Every benchmark with its defaults; the build and view benchmarks on the demo songs (work/bench).
 bench: setup
-	for b in benchmarks/bench_*.py; do echo "== $$b"; $(VENV)/python $$b || exit 1; done
+	for b in benchmarks/bench_*.py; do case $$b in */bench_build.py|*/bench_view.py) continue;; esac; \
+	  echo "== $$b"; $(VENV)/python $$b || exit 1; done
+	@echo "== benchmarks/bench_build.py"
+	$(VENV)/python benchmarks/bench_build.py manifests/demo.toml --workdir work/bench --out shards/bench
+	@echo "== benchmarks/bench_view.py"
+	$(VENV)/python benchmarks/bench_view.py manifests/demo.toml --song nocturne -w work/bench
 
 clean:
 	rm -rf work shards runs

@@ -66,4 +66,6 @@ def main(song_dir: Path) -> None:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) != 2 or not (Path(sys.argv[1]) / "retarget_extra.parquet").exists():
+        sys.exit("usage: diag_keydown.py WORKDIR/SONG (a song folder the retarget stage finished)")
     main(Path(sys.argv[1]))
