@@ -24,6 +24,9 @@ from urllib.parse import quote
 
 from pandora_data.errors import PandoraError
 
+_STOP_WAIT_S = 5.0  # how long a stopped viewer (and the binary it started) may take to exit
+_STOP_POLL_S = 0.05
+
 LOOPBACK = "127.0.0.1"
 _READY_S = 20.0  # a viewer that does not listen by then is not coming up
 _POLL_S = 0.1
@@ -54,11 +57,22 @@ class Viewer:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.process.pid, signal.SIGTERM)
             try:
-                self.process.wait(timeout=5)
+                self.process.wait(timeout=_STOP_WAIT_S)
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(self.process.pid, signal.SIGKILL)
                 self.process.wait()
+        # The wrapper may exit before the viewer binary it started (same group) has closed its
+        # sockets: wait for the whole group, then kill what is left.
+        deadline = time.monotonic() + _STOP_WAIT_S
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(self.process.pid, 0)
+            except (ProcessLookupError, PermissionError):
+                return
+            time.sleep(_STOP_POLL_S)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.process.pid, signal.SIGKILL)
 
     def why(self) -> str:
         """The last clause of the viewer's last output line, e.g. why it exited."""

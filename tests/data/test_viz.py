@@ -306,7 +306,7 @@ def test_viewer_executable_is_the_environments():
     assert exe.name == "rerun" and os.access(exe, os.X_OK)
 
 
-_PORT_CLOSE_S = 5.0
+_PORT_CLOSE_S = 15.0
 
 
 def test_serve_binds_loopback_and_prints_the_address(demo_workdir):
