@@ -1093,20 +1093,7 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
     if ref.residual_px > _MAX_RESIDUAL_PITCH * ref.pitch_px:
         raise _fail(f"key edges do not fit one plane (residual {ref.residual_px:.2f} px, "
                     f"white key {ref.pitch_px:.1f} px)", 45)
-    h = np.linalg.inv(ref.g)
-    h /= h[2, 2]
-    cv_w = _excess_cv(_width_regularity(h, ref.features, ref.inliers), ref.residual_px,
-                      ref.pitch_px)
-    gaps_found = int((ref.features.kind == 0).sum())
-    parts = {
-        "residual": float(np.clip(1 - ref.residual_px / (_RES_CONF_PITCH * ref.pitch_px), 0, 1)),
-        "grouping": fit.grouping,
-        "regularity": float(np.clip(1 - cv_w / _REG_CONF_CV, 0, 1)),
-        "front_side": side_margin,
-        "gaps_found": gaps_found / max(1, ref.features.searched_gaps),
-    }
-    conf = (parts["residual"] * parts["grouping"] * parts["regularity"] * parts["front_side"]
-            * (0.5 + 0.5 * parts["gaps_found"]))
+    h, conf, parts, cv_w = _confidence(ref, fit, side_margin)
     front_img = _direction(ref.g, np.array([[0.0, _key_y((plo + phi) // 2)]]), 0)[0]
     details = {
         "blackhat_kernel": kernel,
@@ -1127,6 +1114,32 @@ def _detect_at(gray: np.ndarray, blobs: _Blobs, row: np.ndarray, kernel: str,
     }
     return KeyboardCalibration(h, size, (plo, phi), keys, ref.residual_px, float(conf),
                                _player_side(front_img), "auto", details)
+
+
+def _confidence(ref: Any, fit: Any, side_margin: float
+                ) -> tuple[np.ndarray, float, dict[str, float], float]:
+    """The image -> key-plane homography and the detection's confidence (0..1) with its parts:
+    edge residual against the white-key width, black-key grouping, white-width regularity,
+    front/back margin and the share of key gaps found.
+
+    Returns:
+        (h (3, 3), confidence, its parts, the white widths' excess coefficient of variation).
+    """
+    h = np.linalg.inv(ref.g)
+    h /= h[2, 2]
+    cv_w = _excess_cv(_width_regularity(h, ref.features, ref.inliers), ref.residual_px,
+                      ref.pitch_px)
+    gaps_found = int((ref.features.kind == 0).sum())
+    parts = {
+        "residual": float(np.clip(1 - ref.residual_px / (_RES_CONF_PITCH * ref.pitch_px), 0, 1)),
+        "grouping": fit.grouping,
+        "regularity": float(np.clip(1 - cv_w / _REG_CONF_CV, 0, 1)),
+        "front_side": side_margin,
+        "gaps_found": gaps_found / max(1, ref.features.searched_gaps),
+    }
+    conf = (parts["residual"] * parts["grouping"] * parts["regularity"] * parts["front_side"]
+            * (0.5 + 0.5 * parts["gaps_found"]))
+    return h, float(conf), parts, cv_w
 
 
 def _rectifier(ends_f: np.ndarray, ends_b: np.ndarray, lengths: np.ndarray) -> np.ndarray:
