@@ -162,7 +162,7 @@ DATA_FEATURES: dict[str, Feature] = {
         "int64", (NUM_FINGERS,), "",
         "where observation.fingertips comes from, per finger: 0 video (tracked), "
         "1 MIDI-only planner, 2 video gap filled by interpolation",
-        names=FINGER_NAMES, stats=False,
+        names=FINGER_NAMES,
     ),
     "observation.fingering": Feature(
         "float32", (NUM_FINGERS,), "", "1 where the finger should press a key at this step",
