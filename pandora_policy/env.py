@@ -20,17 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pandora_data.dataset.layout import ALIGNED_MIDI_B64_KEY
 from pandora_data.errors import PandoraError
 from pandora_data.schema import CONTROL_TIMESTEP_S, GOAL_DIM, N_STEPS_LOOKAHEAD, NUM_KEYS
 
 from .data import GOAL, STATE
 
-MIDI_B64_KEY = "aligned_midi_b64"  # episode meta: base64 of the song's aligned.mid
-MIDI_PATH_KEY = "midi_path"  # episode meta fallback: path of aligned.mid
-
 
 def episode_midi(meta: dict, dest_dir: str | Path) -> Path:
-    """Writes/locates the aligned MIDI of an episode from its shard meta.
+    """Writes the aligned MIDI an episode carries in its shard meta (base64) to ``dest_dir``.
 
     Args:
         meta: :meth:`ShardReader.episode_meta` row (its ``meta`` entry is the episode's extra).
@@ -41,14 +39,12 @@ def episode_midi(meta: dict, dest_dir: str | Path) -> Path:
     """
     extra = meta.get("meta") or {}
     song = meta.get("song_id", "?")
-    if extra.get(MIDI_B64_KEY):
+    if extra.get(ALIGNED_MIDI_B64_KEY):
         path = Path(dest_dir) / f"{song}.mid"
-        path.write_bytes(base64.b64decode(extra[MIDI_B64_KEY]))
+        path.write_bytes(base64.b64decode(extra[ALIGNED_MIDI_B64_KEY]))
         return path
-    if extra.get(MIDI_PATH_KEY) and Path(extra[MIDI_PATH_KEY]).is_file():
-        return Path(extra[MIDI_PATH_KEY])
     raise PandoraError(
-        f"episode of song {song!r} carries no MIDI (meta key {MIDI_B64_KEY!r} or {MIDI_PATH_KEY!r})"
+        f"episode of song {song!r} carries no MIDI (meta key {ALIGNED_MIDI_B64_KEY!r})"
         "; rebuild the shards with a current `pandora-data build`"
     )
 
