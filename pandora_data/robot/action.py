@@ -15,9 +15,8 @@ import mujoco
 import numpy as np
 
 from pandora_data.robot.scene import HandsScene, hands_scene
+from pandora_data.schema import ACTION_DIM, HAND_ACTIONS
 
-ACTION_DIM = 45
-HAND_ACTIONS = 22
 SUSTAIN_INDEX = ACTION_DIM - 1
 # forearm_tx, forearm_ty: the last two of each hand's actions (right hand, then left).
 FOREARM_ACTIONS = np.array([HAND_ACTIONS - 2, HAND_ACTIONS - 1,

@@ -17,11 +17,9 @@ import numpy as np
 
 from pandora_data.errors import StageError
 from pandora_data.metrics import coverage, onset_f1, robopianist_prf
-
-_CONTROL_TIMESTEP_S = 0.05
-_N_STEPS_LOOKAHEAD = 10
-NUM_KEYS = 88
-GOAL_DIM = NUM_KEYS + 1
+from pandora_data.schema import CONTROL_TIMESTEP_S as _CONTROL_TIMESTEP_S
+from pandora_data.schema import GOAL_DIM
+from pandora_data.schema import N_STEPS_LOOKAHEAD as _N_STEPS_LOOKAHEAD
 
 
 def make_env(

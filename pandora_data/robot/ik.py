@@ -31,10 +31,10 @@ import numpy as np
 from pandora_data.piano import geometry
 from pandora_data.robot.config import DEFAULT_CLEARANCE_M, DEFAULT_PRESS_DEPTH_M, MIN_HAND_GAP_M
 from pandora_data.robot.scene import COUPLED_JOINTS, HAND_PREFIXES, HandsScene, hands_scene
-from pandora_data.schema import FINGERS_PER_HAND, NUM_FINGERS
+from pandora_data.schema import CONTROL_TIMESTEP_S, FINGERS_PER_HAND, NUM_FINGERS
 
 _SOLVER = "daqp"
-_DT_S = 0.05  # one control step (schema.CONTROL_TIMESTEP_S); velocity limits act per step
+_DT_S = CONTROL_TIMESTEP_S  # velocity limits act per control step
 _DEFAULT_MAX_ITERS = 12
 _SETTLE_SOLVES = 4  # extra solves of the first step, from the rest pose
 _DEFAULT_TOL_M = 5e-4  # stop iterating once every active fingertip is within 0.5 mm

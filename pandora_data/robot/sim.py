@@ -16,7 +16,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-HAND_ACTIONS = 44  # right hand 22 + left hand 22; the 45th action is the sustain pedal
+from pandora_data.schema import HAND_ACTIONS
+
+HAND_ACTUATORS = 2 * HAND_ACTIONS  # both hands' actuators; the 45th action is the sustain pedal
 
 
 class MjView:
@@ -51,7 +53,7 @@ class MjView:
 
     def step(self, action: np.ndarray) -> None:
         """One control step of ``action`` (45,) on this view's data (copies only)."""
-        self.data.ctrl[self.act_ids] = action[:HAND_ACTIONS]
+        self.data.ctrl[self.act_ids] = action[:HAND_ACTUATORS]
         for _ in range(self.substeps):
             mujoco.mj_step2(self.model, self.data)
             mujoco.mj_step1(self.model, self.data)
