@@ -174,6 +174,8 @@ def train(
     lr: float = typer.Option(1e-4, help="Peak learning rate."),
     val_fraction: float = typer.Option(0.1, help="Share of episodes held out for validation."),
     split: str = typer.Option("all", help="Dataset split to train on: train, val, test or all."),
+    max_songs: int | None = typer.Option(None, help="Train on the split's first N songs only "
+                                         "(nested subsets, ranked by the song-id hash)."),
     ddim_steps: int = typer.Option(10, help="Default DDIM steps stored in the checkpoint."),
     prediction: str = typer.Option("sample", help="Model output: sample (x0, learns on CPU "
                                    "schedules) or epsilon (noise)."),
@@ -190,6 +192,8 @@ def train(
         raise PandoraError(f"--val-fraction {val_fraction}: give a share in [0, 1)")
     if not lr > 0:  # also NaN
         raise PandoraError(f"--lr {lr}: give a positive learning rate")
+    if max_songs is not None and max_songs < 1:
+        raise PandoraError(f"--max-songs {max_songs}: give >= 1 (or leave it out for every song)")
     if prediction not in ("epsilon", "sample"):
         raise PandoraError(f"--prediction {prediction}: use epsilon or sample")
     check_output(out, "--out", _RUN_MIN_FREE_MIB)
@@ -205,7 +209,8 @@ def train(
 
     cfg = TrainConfig(dataset=str(dataset), out=str(out), epochs=epochs, batch_size=batch_size,
                       device=device, seed=seed, max_steps=max_steps, lr=lr,
-                      val_fraction=val_fraction, split=split, threads=threads)
+                      val_fraction=val_fraction, split=split, threads=threads,
+                      max_songs=max_songs)
     pcfg = PolicyConfig(down_dims=dims, residual=not no_residual,
                         use_fingertips=fingertips, ddim_steps=ddim_steps, prediction=prediction)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)

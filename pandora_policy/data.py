@@ -209,12 +209,27 @@ def split_pool(reader: Any, split: str = ALL_SPLITS) -> list[int]:
     return reader.split_episodes(split)
 
 
+def first_songs(reader: Any, episodes: list[int], max_songs: int) -> list[int]:
+    """The episodes of the first ``max_songs`` songs among ``episodes``, ranked by
+    :func:`~pandora_data.dataset.splits.song_hash`: nested (the first 5 songs are among the first
+    15) and independent of the manifest order, for learning curves over the number of songs."""
+    from pandora_data.dataset.splits import song_hash
+
+    ids = reader.song_ids()
+    ranked = sorted({ids[i] for i in episodes}, key=song_hash)[:max_songs]
+    keep = set(ranked)
+    return [i for i in episodes if ids[i] in keep]
+
+
 def training_episodes(
-    reader: Any, split: str, val_fraction: float, seed: int
+    reader: Any, split: str, val_fraction: float, seed: int, max_songs: int | None = None
 ) -> tuple[list[int], list[int]]:
-    """(train, val) episode indices: the episodes of ``split``, a seeded ``val_fraction`` of
-    them held out for the validation loss (:func:`split_episodes`)."""
+    """(train, val) episode indices: the episodes of ``split`` (of its first ``max_songs`` songs,
+    :func:`first_songs`, where given), a seeded ``val_fraction`` of them held out for the
+    validation loss (:func:`split_episodes`)."""
     pool = split_pool(reader, split)
+    if max_songs is not None:
+        pool = first_songs(reader, pool, max_songs)
     train, val = split_episodes(len(pool), val_fraction, seed)
     return [pool[i] for i in train], [pool[i] for i in val]
 

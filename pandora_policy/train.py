@@ -73,6 +73,7 @@ class TrainConfig:
     max_steps: int | None = None
     val_fraction: float = 0.1
     split: str = "all"  # dataset split to train on (train, val, test; all: every episode)
+    max_songs: int | None = None  # only the split's first N songs (data.first_songs)
     cache_frames: int = DEFAULT_CACHE_FRAMES
     num_workers: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
@@ -235,7 +236,8 @@ def _setup(cfg: TrainConfig, pcfg: PolicyConfig | None, resume: bool) -> _Sessio
     pcfg = pcfg or PolicyConfig()
 
     reader = open_shards(cfg.dataset)
-    train_eps, val_eps = training_episodes(reader, cfg.split, cfg.val_fraction, cfg.seed)
+    train_eps, val_eps = training_episodes(reader, cfg.split, cfg.val_fraction, cfg.seed,
+                                           cfg.max_songs)
     norm = fit_normalizer(reader, train_eps, pcfg.residual, pcfg.use_fingertips)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     policy = DiffusionPolicy(pcfg, norm).to(device)

@@ -21,10 +21,16 @@ ALL = "all"  # the selector for every episode, whatever its split
 _HASH_BYTES = 8
 
 
+def song_hash(song_id: str) -> float:
+    """The song's ``u`` in [0, 1) (see the module docstring): its split, and its rank in a split
+    (the first N songs of a split by ``u`` are a subset of its first M > N, whatever the dataset)."""
+    digest = hashlib.sha256(song_id.encode("utf-8")).digest()[:_HASH_BYTES]
+    return int.from_bytes(digest, "big") / float(1 << (8 * _HASH_BYTES))
+
+
 def split_of(song_id: str) -> str:
     """The split of a song: ``train``, ``val`` or ``test`` (see the module docstring)."""
-    digest = hashlib.sha256(song_id.encode("utf-8")).digest()[:_HASH_BYTES]
-    u = int.from_bytes(digest, "big") / float(1 << (8 * _HASH_BYTES))
+    u = song_hash(song_id)
     edge = 0.0
     for name, frac in zip(SPLITS, FRACTIONS, strict=True):
         edge += frac

@@ -71,3 +71,19 @@ def test_cli_train_split_is_recorded(shards: Path, tmp_path: Path) -> None:
     res = runner.invoke(app, [*base, "--out", str(tmp_path / "bad"), "--split", "nope"])
     assert res.exit_code != 0 and "Traceback" not in res.output
     assert "--split nope" in res.output and "train, val, test" in res.output
+
+
+def test_max_songs_takes_nested_subsets_by_the_id_hash(shards: Path) -> None:
+    from pandora_data.dataset.splits import song_hash
+
+    r = open_shards(shards)
+    ranked = sorted(TRAIN, key=song_hash)
+    one, _ = training_episodes(r, "train", 0.0, seed=0, max_songs=1)
+    two, _ = training_episodes(r, "train", 0.0, seed=0, max_songs=2)
+    assert _songs(r, one) == ranked[:1]
+    assert set(_songs(r, two)) == set(ranked[:2]) and set(one) < set(two)
+    assert sorted(_songs(r, training_episodes(r, "train", 0.0, 0, max_songs=99)[0])) == sorted(TRAIN)
+    from pandora_policy.data import first_songs
+
+    pool = r.split_episodes("train")
+    assert set(first_songs(r, pool[::-1], 2)) == set(two)  # not the dataset's episode order
