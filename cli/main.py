@@ -252,10 +252,14 @@ def eval_(
                              "(processes); each batches DDIM across its songs' rollouts."),
     split: str = typer.Option("all", help="Evaluate the songs of this dataset split: train, val, "
                               "test or all."),
+    out: Path | None = typer.Option(None, "--out", help="Folder for eval.json and eval.md "
+                                    "(default: <checkpoint>/eval)."),
 ) -> None:
-    """Closed-loop RoboPianist rollouts: policy vs IK nominal; writes eval.json and eval.md."""
+    """Closed-loop RoboPianist rollouts: policy vs IK nominal (and the expert, where the song has
+    an episode); writes eval.json and eval.md."""
     _check_run_dir(checkpoint, "--checkpoint")
-    check_output(checkpoint / "eval", "--checkpoint", _EVAL_MIN_FREE_MIB)
+    out = out if out is not None else checkpoint / "eval"
+    check_output(out, "--out" if out != checkpoint / "eval" else "--checkpoint", _EVAL_MIN_FREE_MIB)
     _check_dataset(dataset)
     import torch
 
@@ -266,9 +270,9 @@ def eval_(
     song_list = [s.strip() for s in songs.split(",") if s.strip()] if songs else None
     result = evaluate(checkpoint, dataset, song_list, ddim_steps, no_residual, video, seed,
                       device, oracle=oracle, log=lambda m: _err.print(m, highlight=False, markup=False),
-                      jobs=jobs, split=split)
+                      jobs=jobs, split=split, out_dir=out)
     _console.print(markdown_table(result), highlight=False, markup=False)
-    _console.print(f"-> {checkpoint / 'eval' / 'eval.json'}", highlight=False, markup=False)
+    _console.print(f"-> {out / 'eval.json'}", highlight=False, markup=False)
 
 
 # --------------------------------------------------------------------------------------------

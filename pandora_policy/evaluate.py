@@ -30,7 +30,7 @@ from pandora_data.errors import PandoraError
 from pandora_data.metrics import onset_f1, robopianist_prf
 from pandora_data.workdir import write_json, write_text
 
-from .data import ALL_SPLITS, FINGERTIPS, NOMINAL, open_shards, split_pool
+from .data import ACTION, ALL_SPLITS, FINGERTIPS, NOMINAL, open_shards, split_pool
 from .env import ResidualActions, SongEnv, StepRecord, episode_midi, temp_midi_dir
 from .policy import DiffusionPolicy, load_policy
 
@@ -38,6 +38,7 @@ METRICS = ("precision", "recall", "f1", "onset_f1")
 _METRIC_TITLES = {"precision": "Precision", "recall": "Recall", "f1": "F1",
                   "onset_f1": "Onset F1"}
 NOMINAL_NAME = "IK nominal"
+EXPERT_NAME = "Expert (demonstration)"
 POLICY_NAME = "Residual DDIM policy"
 ABSOLUTE_POLICY_NAME = "DDIM policy (absolute)"
 EVAL_DIR = "eval"
@@ -324,14 +325,18 @@ def markdown_table(result: dict) -> str:
         return f"| {name} | " + " | ".join(f"{d[m]:.3f}" for m in METRICS) + " |"
 
     mean = result["mean"]
-    lines = [f"Mean over {len(result['songs'])} song(s), DDIM {result['ddim_steps']} steps.", "",
-             head, sep, row(NOMINAL_NAME, mean["nominal"]), row(policy_name, mean["policy"]), ""]
+    methods = ((NOMINAL_NAME, "nominal"), (policy_name, "policy"), (EXPERT_NAME, "expert"))
+    lines = [f"Mean over {len(result['songs'])} song(s), DDIM {result['ddim_steps']} steps"
+             + (f"; the expert's over the {mean['expert_songs']} with an episode."
+                if mean.get("expert") else "."), "", head, sep]
+    lines += [row(name, mean[key]) for name, key in methods if mean.get(key)] + [""]
     lines += ["| Song | Method | " + " | ".join(_METRIC_TITLES[m] for m in METRICS) + " |",
               "|---|---|" + "---:|" * len(METRICS)]
     for s in result["songs"]:
-        for name, key in ((NOMINAL_NAME, "nominal"), (policy_name, "policy")):
-            lines.append(f"| {s['song']} | {name} | "
-                         + " | ".join(f"{s[key][m]:.3f}" for m in METRICS) + " |")
+        for name, key in methods:
+            if s.get(key):
+                lines.append(f"| {s['song']} | {name} | "
+                             + " | ".join(f"{s[key][m]:.3f}" for m in METRICS) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -360,12 +365,17 @@ def _open_items(reader: Any, items: Sequence[int | str], tmp: Path,
     return out
 
 
-def _song_row(it: _Item, base: RolloutResult, pol: RolloutResult, oracle: str,
-              recorder: _VideoRecorder | None) -> dict:
-    """eval.json's entry of one song: metrics of both rollouts, timing, reward terms, video."""
+def _song_row(it: _Item, base: RolloutResult, pol: RolloutResult, expert: RolloutResult | None,
+              oracle: str, recorder: _VideoRecorder | None) -> dict:
+    """eval.json's entry of one song: metrics of the rollouts, timing, reward terms, video.
+
+    Where the song has an episode, its expert ``action`` (the demonstration the policy learnt
+    from) is replayed in the same environment too: the ceiling the policy is measured against.
+    """
     row: dict[str, Any] = {
         "song": it.song, "episode": it.episode, "steps": pol.steps,
         "policy": pol.metrics, "nominal": base.metrics,
+        "expert": expert.metrics if expert is not None else None,
         "timing": {"policy_rollout_s": pol.wall_s, "policy_sampling_s": pol.policy_s,
                    "chunks": pol.chunks, "nominal_rollout_s": base.wall_s,
                    "ms_per_chunk": 1e3 * pol.policy_s / max(pol.chunks, 1)},
@@ -398,10 +408,12 @@ def _evaluate_items(checkpoint: str, dataset: str, items: Sequence[int | str], s
     with temp_midi_dir() as tmp:
         for b in range(0, len(items), lanes):
             batch = _open_items(reader, items[b : b + lanes], Path(tmp), say)
-            bases = []
+            bases, experts = [], []
             for it in batch:
-                say(f"{it.song}: nominal rollout ({it.env.num_steps} steps)")
+                say(f"{it.song}: nominal and expert rollouts ({it.env.num_steps} steps)")
                 bases.append(rollout(it.env, it.frames[NOMINAL]))
+                experts.append(rollout(it.env, it.frames[ACTION]) if it.episode is not None
+                               else None)
             say(f"{', '.join(it.song for it in batch)}: policy rollouts, DDIM {steps} steps, "
                 f"{len(batch)} in one batch")
             recs = [_VideoRecorder(Path(out) / f"{it.song}.mp4", it.env) if video else None
@@ -410,8 +422,9 @@ def _evaluate_items(checkpoint: str, dataset: str, items: Sequence[int | str], s
                             policy, [it.frames.get(FINGERTIPS) for it in batch], steps,
                             seed=seed,
                             on_frame=(lambda j, e, r=recs: r[j].add(e)) if video else None)
-            rows += [_song_row(it, base, pol, oracle, rec)
-                     for it, base, pol, rec in zip(batch, bases, pols, recs, strict=True)]
+            rows += [_song_row(it, base, pol, exp, oracle, rec)
+                     for it, base, pol, exp, rec in zip(batch, bases, pols, experts, recs,
+                                                        strict=True)]
     return rows
 
 
@@ -504,6 +517,10 @@ def evaluate(
         "seed": seed, "songs": rows,
         "mean": {"policy": _mean(rows, "policy"), "nominal": _mean(rows, "nominal")},
     }
+    with_expert = [r for r in rows if r.get("expert")]
+    if with_expert:
+        result["mean"]["expert"] = _mean(with_expert, "expert")
+        result["mean"]["expert_songs"] = len(with_expert)
     write_json(out / "eval.json", result)
     write_text(out / "eval.md", markdown_table(result))
     return result

@@ -66,6 +66,11 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
     ref = replay(ep["action.nominal"], midi)
     for m in ("precision", "recall", "f1", "onset_f1"):
         assert row["nominal"][m] == pytest.approx(ref.metrics[m])
+    # ... and the expert row is the episode's own action replayed the same way.
+    ref = replay(ep["action"], midi)
+    for m in ("precision", "recall", "f1", "onset_f1"):
+        assert row["expert"][m] == pytest.approx(ref.metrics[m])
+    assert out["mean"]["expert_songs"] == 1 and "| Expert (demonstration) |" in md
 
     with pytest.raises(PandoraError, match="not in the dataset"):
         evaluate(run, shards, songs=["nope"])
@@ -80,6 +85,7 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
     for method in ("policy", "nominal"):
         assert planned["songs"][0][method] == row[method]
     assert planned["songs"][1]["episode"] is None and planned["songs"][1]["steps"] >= 38
+    assert planned["songs"][1]["expert"] is None and planned["mean"]["expert_songs"] == 1
     assert 0.0 <= planned["songs"][1]["nominal"]["onset_f1"] <= 1.0
     with pytest.raises(PandoraError, match="residual"):
         evaluate(run, shards, no_residual=True)
