@@ -101,6 +101,8 @@ def _cast(name: str, tp: Any, raw: Any) -> Any:
     if tp is str:
         if isinstance(raw, str):
             return raw
+        if isinstance(raw, bool):  # a TOML true/false for a string option such as "auto|true|false"
+            return "true" if raw else "false"
         raise ValueError("must be a string")
     if tp is Path:
         if isinstance(raw, str | Path):
@@ -112,10 +114,7 @@ def _cast(name: str, tp: Any, raw: Any) -> Any:
 def config_class(stage: str) -> type:
     """The registered config dataclass of ``stage`` (importing its stage module)."""
     if stage not in _REGISTRY:
-        try:
-            importlib.import_module(f"pandora_data.stages.{stage}")
-        except ModuleNotFoundError:
-            pass
+        _import_stage(stage)
     if stage not in _REGISTRY:
         raise PandoraError(f"unknown option prefix {stage!r}: no stage has a config of that name; "
                            f"stages with options: {', '.join(sorted(known_stages()))}")
@@ -126,11 +125,22 @@ def known_stages() -> list[str]:
     from pandora_data.stages import STAGE_ORDER
 
     for st in STAGE_ORDER:
-        try:
-            importlib.import_module(f"pandora_data.stages.{st}")
-        except ModuleNotFoundError:
-            pass
+        _import_stage(st)
     return sorted(_REGISTRY)
+
+
+def _import_stage(stage: str) -> None:
+    """Imports ``pandora_data.stages.<stage>`` (which registers its config), if there is one.
+
+    Only the stage module itself may be missing (an unknown prefix); a dependency it fails to
+    import is a broken install and is raised, not reported as an unknown option.
+    """
+    name = f"pandora_data.stages.{stage}"
+    try:
+        importlib.import_module(name)
+    except ModuleNotFoundError as e:
+        if e.name != name:
+            raise
 
 
 def option_names(stage: str) -> list[str]:

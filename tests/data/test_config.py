@@ -80,3 +80,36 @@ def test_manifest_song_options_are_validated_at_load(tmp_path):
     m.write_text('[[songs]]\nid = "a"\nmidi = "a.mid"\n[songs.options.cfgtest]\npasses = "x"\n')
     with pytest.raises(PandoraError, match=r"m.toml: song 'a', field 'options'"):
         manifest.load(m)
+
+
+def test_a_stage_whose_dependency_is_missing_is_not_an_unknown_prefix(monkeypatch):
+    """An ImportError inside a stage module is a broken install: raised, not 'unknown option'."""
+    import importlib
+
+    from pandora_data import config as config_mod
+
+    real = importlib.import_module
+
+    def fake(name, *a, **k):
+        if name == "pandora_data.stages.nosuchstage":
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        if name == "pandora_data.stages.brokenstage":
+            raise ModuleNotFoundError("No module named 'somedep'", name="somedep")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(config_mod.importlib, "import_module", fake)
+    with pytest.raises(PandoraError, match="unknown option prefix 'nosuchstage'"):
+        config_mod.config_class("nosuchstage")
+    with pytest.raises(ModuleNotFoundError, match="somedep"):
+        config_mod.config_class("brokenstage")
+
+
+def test_a_toml_bool_for_a_string_option_is_its_toml_spelling():
+    from pandora_data.config import config_class
+
+    align = config_class("align")
+    cfg = build_config(align, {"align.fix_octaves": True})
+    assert cfg.fix_octaves == "true" and cfg.fix_mode == "true"
+    assert build_config(align, {"align.fix_octaves": False}).fix_octaves == "false"
+    with pytest.raises(PandoraError, match="fix_octaves"):
+        build_config(align, {"align.fix_octaves": 3})
