@@ -15,8 +15,9 @@ pixels of the visible keyboard's front-left, front-right, back-right, back-left 
 ``lowest_pitch``, the MIDI pitch of the leftmost fully visible white key) and ``transpose``
 (octaves to shift out-of-range MIDI pitches by), and ``[songs.options]``: per-song stage options
 (``[songs.options.retarget]`` with ``press_depth_m = 0.012``, or dotted keys), validated against the
-stages' config dataclasses (:mod:`pandora_data.config`). Unknown keys are errors so typos never
-pass silently.
+stages' config dataclasses (:mod:`pandora_data.config`). A top-level ``[defaults.options]`` table
+(``[defaults.options.retarget]``) gives options to every song; a song's own win. Unknown keys are
+errors so typos never pass silently.
 
 A song needs a MIDI, a video, or both. A video-only song (no ``midi``) runs the video stages
 (fetch, track, calibrate, depth) and ``view``; align and later stages need the MIDI and say so.
@@ -128,19 +129,33 @@ def load(path: Path | str) -> list[Song]:
     if not isinstance(songs_raw, list) or not songs_raw:
         raise _err(path, None, "songs", "no [[songs]] entries; add at least one [[songs]] table")
     base = path.parent.resolve()
+    defaults = _parse_defaults(path, doc.get("defaults", {}))
     songs: list[Song] = []
     seen: set[str] = set()
     for i, raw in enumerate(songs_raw):
         sid = raw.get("id") if isinstance(raw, dict) else None
         label = sid if isinstance(sid, str) else f"#{i + 1}"
-        songs.append(_parse_song(path, base, raw, label))
+        songs.append(_parse_song(path, base, raw, label, defaults))
         if songs[-1].id in seen:
             raise _err(path, label, "id", "duplicate id; every song id must be unique")
         seen.add(songs[-1].id)
     return songs
 
 
-def _parse_song(path: Path, base: Path, raw: Any, label: str) -> Song:
+def _parse_defaults(path: Path, table: Any) -> dict[str, Any]:
+    """``[defaults.options]``: stage options of every song (a song's own ``[songs.options]``
+    win), e.g. a corpus's cheaper retarget settings."""
+    if not isinstance(table, dict):
+        raise _err(path, None, "defaults", "must be a table, e.g. [defaults.options.retarget]")
+    unknown = set(table) - {"options"}
+    if unknown:
+        raise _err(path, None, f"defaults.{sorted(unknown)[0]}",
+                   "unknown field; [defaults] holds only options ([defaults.options.<stage>])")
+    return _parse_options(path, None, table.get("options", {}))
+
+
+def _parse_song(path: Path, base: Path, raw: Any, label: str,
+                defaults: dict[str, Any] | None = None) -> Song:
     if not isinstance(raw, dict):
         raise _err(path, label, None, "each [[songs]] entry must be a table")
     unknown = set(raw) - _SONG_KEYS
@@ -190,7 +205,7 @@ def _parse_song(path: Path, base: Path, raw: Any, label: str) -> Song:
         keyboard = _parse_keyboard(path, label, raw["keyboard"])
         if video is None:
             raise _err(path, label, "keyboard", "a keyboard override needs a video")
-    options = _parse_options(path, label, raw.get("options", {}))
+    options = {**(defaults or {}), **_parse_options(path, label, raw.get("options", {}))}
     return Song(
         id=sid, midi=midi, video=video, offset_s=offset, source=raw.get("source", ""),
         license=raw.get("license", ""), task=raw.get("task", ""), transpose=transpose,
@@ -198,16 +213,19 @@ def _parse_song(path: Path, base: Path, raw: Any, label: str) -> Song:
     )
 
 
-def _parse_options(path: Path, label: str, table: Any) -> dict[str, Any]:
-    """``[songs.options]``: per-song stage options (``[songs.options.retarget]`` tables or
-    dotted keys), checked against the stages' config dataclasses now, not when the stage runs."""
+def _parse_options(path: Path, label: str | None, table: Any) -> dict[str, Any]:
+    """``[songs.options]`` (``label`` the song) or ``[defaults.options]`` (``label`` None): stage
+    options (``[songs.options.retarget]`` tables or dotted keys), checked against the stages'
+    config dataclasses now, not when the stage runs."""
     from pandora_data.config import check_options, flatten_options
 
+    where = "[defaults]" if label is None else "[songs]"
     if not isinstance(table, dict):
-        raise _err(path, label, "options", "must be a table, e.g. [songs.options.retarget]")
+        raise _err(path, label, "options", f"must be a table, e.g. {where[:-1]}.options.retarget]")
     options = flatten_options(table)
     try:
-        check_options(options, where=f"{path}: song {label!r}, field 'options'")
+        check_options(options, where=f"{path}: " + ("[defaults.options]" if label is None else
+                                                  f"song {label!r}, field 'options'"))
     except PandoraError as e:
         raise PandoraError(str(e)) from None
     return options

@@ -312,10 +312,26 @@ def _toml_str(s: str) -> str:
     return json.dumps(s, ensure_ascii=False)
 
 
+# The retarget options a corpus manifest gives every song ([defaults.options.retarget]): the
+# closed-loop pass with the physics lookahead, without the learning passes or the second ("held")
+# plan. On bach/bwv269 and bach/bwv347 (2-core CPU) the expert scores per-step F1 / onset F1
+# 0.658 / 0.862 and 0.613 / 0.855 at 0.70 CPU s per s of music, against 0.704 / 0.879 and
+# 0.663 / 0.858 at 3.1 with the stage's defaults: a corpus of hundreds of songs builds faster than
+# real time per core.
+CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False}
+
+
 def manifest_text(pieces: list[CorpusPiece], title: str) -> str:
-    """A manifest (TOML) listing ``pieces`` as MIDI-only songs."""
+    """A manifest (TOML) listing ``pieces`` as MIDI-only songs, with the corpus retarget options
+    (:data:`CORPUS_RETARGET_OPTIONS`) as every song's defaults."""
     lines = [f"# {title}", "# Written by `pandora-data corpus`; every song is MIDI-only "
-             f"({MUSIC21_SCHEME}<corpus path>).", ""]
+             f"({MUSIC21_SCHEME}<corpus path>).", "",
+             "# Every song's retarget: one closed-loop pass with the physics lookahead (about 4x",
+             "# cheaper than the stage's defaults, per-step F1 ~0.05 lower). Delete this table,",
+             "# or override a field with --set retarget.<field>=..., for the full passes.",
+             "[defaults.options.retarget]"]
+    lines += [f"{k} = {str(v).lower() if isinstance(v, bool) else v}"
+              for k, v in CORPUS_RETARGET_OPTIONS.items()] + [""]
     for p in pieces:
         prov = provenance(p)
         lines += ["[[songs]]", f"id = {_toml_str(p.id)}", f"midi = {_toml_str(p.midi)}",

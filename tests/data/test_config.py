@@ -82,6 +82,32 @@ def test_manifest_song_options_are_validated_at_load(tmp_path):
         manifest.load(m)
 
 
+def test_manifest_defaults_options_apply_to_every_song_and_songs_win(tmp_path):
+    (tmp_path / "a.mid").write_bytes(b"MThd")
+    m = tmp_path / "m.toml"
+    songs = ('[[songs]]\nid = "a"\nmidi = "a.mid"\n[songs.options.cfgtest]\npasses = 2\n'
+             '[[songs]]\nid = "b"\nmidi = "a.mid"\n')
+    m.write_text('[defaults.options.cfgtest]\npasses = 9\nlookahead = false\n' + songs)
+    a, b = manifest.load(m)
+    assert a.options == {"cfgtest.passes": 2, "cfgtest.lookahead": False}
+    assert b.options == {"cfgtest.passes": 9, "cfgtest.lookahead": False}
+    m.write_text('[defaults.options.cfgtest]\npasses = "x"\n' + songs)
+    with pytest.raises(PandoraError, match=r"passes.*m.toml: \[defaults.options\]"):
+        manifest.load(m)
+    m.write_text('[defaults]\ntranspose = 1\n' + songs)  # [defaults] holds options only
+    with pytest.raises(PandoraError, match=r"field 'defaults.transpose'"):
+        manifest.load(m)
+
+
+def test_the_corpus_manifest_gives_every_song_the_corpus_retarget_options(tmp_path):
+    from pandora_data.music.corpus import CORPUS_RETARGET_OPTIONS, collection, manifest_text
+
+    m = tmp_path / "bach.toml"
+    m.write_text(manifest_text(collection("bach-chorales", limit=2), "two chorales"))
+    want = {f"retarget.{k}": v for k, v in CORPUS_RETARGET_OPTIONS.items()}
+    assert [s.options for s in manifest.load(m)] == [want, want]
+
+
 def test_a_stage_whose_dependency_is_missing_is_not_an_unknown_prefix(monkeypatch):
     """An ImportError inside a stage module is a broken install: raised, not 'unknown option'."""
     import importlib
