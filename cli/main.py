@@ -169,6 +169,9 @@ def train(
                                      help="Predict absolute actions (ablation)."),
     fingertips: bool = typer.Option(False, "--fingertips",
                                     help="Condition on observation.fingertips too."),
+    nominal_cond: bool = typer.Option(False, "--nominal-cond/--no-nominal-cond",
+                                      help="Condition on action.nominal (the IK plan's action) "
+                                      "of the observed steps."),
     seed: int = typer.Option(0, help="Random seed."),
     max_steps: int | None = typer.Option(None, help="Stop after this many optimiser steps."),
     lr: float = typer.Option(1e-4, help="Peak learning rate."),
@@ -212,7 +215,8 @@ def train(
                       val_fraction=val_fraction, split=split, threads=threads,
                       max_songs=max_songs)
     pcfg = PolicyConfig(down_dims=dims, residual=not no_residual,
-                        use_fingertips=fingertips, ddim_steps=ddim_steps, prediction=prediction)
+                        use_fingertips=fingertips, use_nominal=nominal_cond,
+                        ddim_steps=ddim_steps, prediction=prediction)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)
     if summary["world_size"] > 1 and not _is_rank0():
         return

@@ -104,17 +104,21 @@ class Normalizer:
         features: name -> range; names are schema features plus ``"target"``.
         residual: whether ``"target"`` is ``action - action.nominal``.
         use_fingertips: whether the conditioning includes ``observation.fingertips``.
+        use_nominal: whether the conditioning includes ``action.nominal`` (the IK plan's action
+            of the step, which the residual corrects).
     """
 
     features: dict[str, FeatureRange]
     residual: bool = True
     use_fingertips: bool = False
+    use_nominal: bool = False
 
     @property
     def obs_dim(self) -> int:
         """Conditioning size per observation step."""
         n = STATE_DIM + (N_STEPS_LOOKAHEAD + 1) * GOAL_DIM
-        return n + (self.features[FINGERTIPS].lo.size if self.use_fingertips else 0)
+        n += self.features[FINGERTIPS].lo.size if self.use_fingertips else 0
+        return n + (ACTION_DIM if self.use_nominal else 0)
 
     def cond_frames(self, frames: dict[str, np.ndarray]) -> np.ndarray:
         """Normalised per-step conditioning (N, obs_dim) from per-frame features (N, ...)."""
@@ -125,6 +129,9 @@ class Normalizer:
         if self.use_fingertips:
             ft = frames[FINGERTIPS]
             parts.append(self.features[FINGERTIPS].normalize(ft).reshape(len(ft), -1))
+        if self.use_nominal:
+            nom = frames[NOMINAL]
+            parts.append(self.features[NOMINAL].normalize(nom).reshape(len(nom), -1))
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     def target_frames(self, frames: dict[str, np.ndarray]) -> np.ndarray:
@@ -135,13 +142,16 @@ class Normalizer:
         return {
             "residual": self.residual,
             "use_fingertips": self.use_fingertips,
+            "use_nominal": self.use_nominal,
             "features": {k: v.to_json() for k, v in self.features.items()},
         }
 
     @classmethod
     def from_json(cls, d: dict) -> Normalizer:
         feats = {k: FeatureRange.from_json(v) for k, v in d["features"].items()}
-        return cls(feats, bool(d["residual"]), bool(d["use_fingertips"]))
+        # Checkpoints from before the nominal conditioning have no "use_nominal".
+        return cls(feats, bool(d["residual"]), bool(d["use_fingertips"]),
+                   bool(d.get("use_nominal", False)))
 
     def save(self, path: str | Path) -> None:
         from pandora_data.workdir import write_json
@@ -167,7 +177,8 @@ def _stats_range(stats: dict, name: str) -> FeatureRange:
 
 
 def fit_normalizer(
-    reader: Any, episodes: Sequence[int], residual: bool = True, use_fingertips: bool = False
+    reader: Any, episodes: Sequence[int], residual: bool = True, use_fingertips: bool = False,
+    use_nominal: bool = False,
 ) -> Normalizer:
     """Builds the normaliser from the shard stats (and the training episodes for residuals)."""
     stats = reader.stats
@@ -180,6 +191,8 @@ def fit_normalizer(
     }
     if use_fingertips:
         feats[FINGERTIPS] = _stats_range(stats, FINGERTIPS)
+    if use_nominal:
+        feats[NOMINAL] = _stats_range(stats, NOMINAL)
     if residual:
         lo = np.full(ACTION_DIM, np.inf, dtype=np.float64)
         hi = np.full(ACTION_DIM, -np.inf, dtype=np.float64)
@@ -189,7 +202,7 @@ def fit_normalizer(
         feats[TARGET] = FeatureRange(lo, hi)
     else:
         feats[TARGET] = _stats_range(stats, ACTION)
-    return Normalizer(feats, residual, use_fingertips)
+    return Normalizer(feats, residual, use_fingertips, use_nominal)
 
 
 def split_episodes(

@@ -124,6 +124,8 @@ def _frame(lane: _Lane, policy: DiffusionPolicy, t: int) -> dict[str, np.ndarray
         if lane.human is None:
             raise PandoraError("this policy needs observation.fingertips in the episode")
         frame[FINGERTIPS] = lane.human[min(t, len(lane.human) - 1)]
+    if policy.normalizer.use_nominal:
+        frame[NOMINAL] = lane.actions.nominal_at(t)
     return frame
 
 

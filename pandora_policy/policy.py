@@ -53,6 +53,10 @@ class PolicyConfig:
     prediction: str = "sample"
     residual: bool = True
     use_fingertips: bool = False
+    # Condition on the IK nominal of the observed steps too (the expert's closed-loop correction
+    # depends on where the plan wants the joints). Off by default: 5 chorales, 3000 steps, unseen
+    # F1 0.433 with it against 0.452 without (README, "What to expect").
+    use_nominal: bool = False
     action_dim: int = ACTION_DIM
     extra: dict = field(default_factory=dict)
 

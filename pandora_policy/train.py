@@ -238,7 +238,8 @@ def _setup(cfg: TrainConfig, pcfg: PolicyConfig | None, resume: bool) -> _Sessio
     reader = open_shards(cfg.dataset)
     train_eps, val_eps = training_episodes(reader, cfg.split, cfg.val_fraction, cfg.seed,
                                            cfg.max_songs)
-    norm = fit_normalizer(reader, train_eps, pcfg.residual, pcfg.use_fingertips)
+    norm = fit_normalizer(reader, train_eps, pcfg.residual, pcfg.use_fingertips,
+                          pcfg.use_nominal and pcfg.residual)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     policy = DiffusionPolicy(pcfg, norm).to(device)
     ema = EMA(policy, cfg.ema_decay, cfg.ema_power)

@@ -57,6 +57,26 @@ def test_normalizer_from_stats_and_residual(shards: Path) -> None:
     assert with_tips.obs_dim == norm.obs_dim + 30
 
 
+def test_nominal_conditioning_is_the_normalised_nominal_of_each_step(shards: Path) -> None:
+    reader = open_shards(shards)
+    plain = fit_normalizer(reader, [0, 1])
+    nom = fit_normalizer(reader, [0, 1], use_nominal=True)
+    assert nom.obs_dim == plain.obs_dim + 45
+    ep = reader.episode(2)
+    cond = nom.cond_frames(ep)
+    assert np.array_equal(cond[:, :plain.obs_dim], plain.cond_frames(ep))
+    lo = np.asarray(reader.stats["action.nominal"]["min"])
+    hi = np.asarray(reader.stats["action.nominal"]["max"])
+    live = hi - lo > 1e-3
+    want = 2 * (ep["action.nominal"] - lo) / np.where(live, hi - lo, 1) - 1
+    assert np.allclose(cond[:, plain.obs_dim:][:, live], want[:, live], atol=1e-5)
+    back = Normalizer.from_json(nom.to_json())
+    assert back.use_nominal and np.array_equal(back.cond_frames(ep), cond)
+    old = nom.to_json()
+    del old["use_nominal"]  # a checkpoint from before the option
+    assert not Normalizer.from_json(old).use_nominal
+
+
 def test_windows_pad_at_edges_and_align_obs_with_actions(shards: Path) -> None:
     reader = open_shards(shards)
     norm = fit_normalizer(reader, [0])

@@ -108,19 +108,26 @@ def test_episode_midi_and_song_env_observations(song, tmp_path: Path) -> None:
         episode_midi({"song_id": "x", "meta": {}}, tmp_path)
 
 
-def _stub_policy(shards: Path, residual: bool, y: np.ndarray) -> DiffusionPolicy:
+def _stub_policy(shards: Path, residual: bool, y: np.ndarray,
+                 conds: list | None = None) -> DiffusionPolicy:
     """A real policy whose DDIM sampler is replaced by a known normalised chunk ``y`` (Tp, A),
-    with a target normaliser far from the identity (asymmetric, a different range per action)."""
+    with a target normaliser far from the identity (asymmetric, a different range per action);
+    a residual one is conditioned on the nominal. ``conds`` collects the conditioning it gets."""
     reader = open_shards(shards)
-    norm = fit_normalizer(reader, [0], residual)
+    norm = fit_normalizer(reader, [0], residual, use_nominal=residual)
     norm.features["target"] = FeatureRange(np.full(ACTION_DIM, -0.2),
                                            np.linspace(0.1, 0.5, ACTION_DIM))
+    if residual:  # the fixture's nominal is constant: give its normaliser a range
+        norm.features["action.nominal"] = FeatureRange(np.full(ACTION_DIM, -1.0),
+                                                       np.full(ACTION_DIM, 1.0))
     cfg = PolicyConfig(down_dims=(32, 64), cond_embed_dim=32, step_embed_dim=16, ddim_steps=2,
-                       residual=residual)
+                       residual=residual, use_nominal=residual)
     policy = DiffusionPolicy(cfg, norm)
     known = torch.from_numpy(y)
 
     def sample_normalized(cond, *args, **kwargs):
+        if conds is not None:
+            conds.append(cond.numpy().copy())
         return known[None].expand(cond.shape[0], -1, -1).clone()
 
     policy.sample_normalized = sample_normalized  # type: ignore[method-assign]
@@ -133,11 +140,14 @@ def test_executed_action_is_nominal_plus_unnormalised_prediction(song, tmp_path:
     shards, _ = song
     reader = open_shards(shards)
     ep = reader.episode(0)
-    nominal = ep["action.nominal"]
+    # A nominal that changes every step, so that the step each chunk sees it at is checked.
+    ramp = np.linspace(0.0, 0.05, len(ep["action.nominal"]), dtype=np.float32)[:, None]
+    nominal = ep["action.nominal"] + ramp
     cfg = PolicyConfig()
     y = np.linspace(-0.9, 0.7, cfg.n_pred * ACTION_DIM, dtype=np.float32).reshape(
         cfg.n_pred, ACTION_DIM)
-    policy = _stub_policy(shards, residual, y)
+    conds: list[np.ndarray] = []
+    policy = _stub_policy(shards, residual, y, conds)
     env = SongEnv(episode_midi(reader.episode_meta(0), tmp_path))
     executed: list[np.ndarray] = []
     step = env.step
@@ -149,6 +159,13 @@ def test_executed_action_is_nominal_plus_unnormalised_prediction(song, tmp_path:
     for t, a in enumerate(executed):
         want = pred[cfg.n_obs - 1 + t % cfg.n_act] + (nominal[t] if residual else 0.0)
         np.testing.assert_allclose(a, want, atol=1e-5, err_msg=f"step {t}")
+    if residual:  # each chunk saw the nominal of its observed steps (t - 1, t), normalised
+        norm = policy.normalizer
+        for c, cond in enumerate(conds):
+            t = c * cfg.n_act
+            seen = cond.reshape(cfg.n_obs, norm.obs_dim)[:, -ACTION_DIM:]
+            want = norm.features["action.nominal"].normalize(nominal[[max(t - 1, 0), t]])
+            np.testing.assert_allclose(seen, want, atol=1e-5, err_msg=f"chunk {c}")
 
 
 def test_residual_actions_add_the_residual_to_the_nominal() -> None:
