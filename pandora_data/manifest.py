@@ -219,9 +219,10 @@ def _parse_options(path: Path, label: str | None, table: Any) -> dict[str, Any]:
     config dataclasses now, not when the stage runs."""
     from pandora_data.config import check_options, flatten_options
 
-    where = "[defaults]" if label is None else "[songs]"
     if not isinstance(table, dict):
-        raise _err(path, label, "options", f"must be a table, e.g. {where[:-1]}.options.retarget]")
+        example = "[defaults.options.retarget]" if label is None else "[songs.options.retarget]"
+        raise _err(path, label, "options" if label is not None else "defaults.options",
+                   f"must be a table, e.g. {example}")
     options = flatten_options(table)
     try:
         check_options(options, where=f"{path}: " + ("[defaults.options]" if label is None else
