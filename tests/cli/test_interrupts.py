@@ -101,9 +101,11 @@ def test_sigint_and_sigkill_in_retarget_then_resume_are_byte_identical(tmp_path:
 def test_sigint_with_parallel_songs_stops_the_workers(tmp_path: Path) -> None:
     manifest = _manifest(tmp_path, ("a", "b"))
     work = tmp_path / "w"
-    proc = _start("align", manifest, "-w", work, "--jobs", "2")
-    _when(lambda: (work / "a" / "reports" / "fetch.json").exists()
-          and (work / "b" / "reports" / "fetch.json").exists(), proc)
+    # Interrupt both songs inside retarget (seconds long): the MIDI-only align of these tiny
+    # songs can end within one poll of its start, so waiting for fetch raced with align's end.
+    proc = _start("build", manifest, "-w", work, "--out", tmp_path / "shards", "--jobs", "2")
+    _when(lambda: (work / "a" / "reports" / "align.json").exists()
+          and (work / "b" / "reports" / "align.json").exists(), proc)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
