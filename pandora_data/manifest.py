@@ -219,14 +219,15 @@ def _parse_options(path: Path, label: str | None, table: Any) -> dict[str, Any]:
     config dataclasses now, not when the stage runs."""
     from pandora_data.config import check_options, flatten_options
 
+    if label is None:
+        fld, example, where = "defaults.options", "[defaults.options.retarget]", "[defaults.options]"
+    else:
+        fld, example, where = "options", "[songs.options.retarget]", f"song {label!r}, field 'options'"
     if not isinstance(table, dict):
-        example = "[defaults.options.retarget]" if label is None else "[songs.options.retarget]"
-        raise _err(path, label, "options" if label is not None else "defaults.options",
-                   f"must be a table, e.g. {example}")
+        raise _err(path, label, fld, f"must be a table, e.g. {example}")
     options = flatten_options(table)
     try:
-        check_options(options, where=f"{path}: " + ("[defaults.options]" if label is None else
-                                                  f"song {label!r}, field 'options'"))
+        check_options(options, where=f"{path}: {where}")
     except PandoraError as e:
         raise PandoraError(str(e)) from None
     return options
