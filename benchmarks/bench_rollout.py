@@ -1,7 +1,8 @@
 """Closed-loop rollout speed: RoboPianist steps/s with the policy in the loop vs the bare env.
 
 Bare = the IK nominal replayed through the same env wrapper (physics only); policy = the residual
-DDIM policy (seed dims, untrained weights: speed only) sampling a chunk every Ta = 8 steps.
+DDIM policy (seed dims, untrained weights: speed only) sampling a chunk every Ta steps
+(PolicyConfig.n_act, 2 by default).
 ratio = policy / bare. The song is robopianist's bundled twinkle-twinkle (or --midi).
 
     .venv/bin/python benchmarks/bench_rollout.py [--ddim-steps 10] [--dims 64,128,256,512]

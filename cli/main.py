@@ -258,6 +258,11 @@ def eval_(
                               "test or all."),
     out: Path | None = typer.Option(None, "--out", help="Folder for eval.json and eval.md "
                                     "(default: <checkpoint>/eval)."),
+    n_act: int | None = typer.Option(None, "--n-act", min=1, help="Steps of each sampled "
+                                     "chunk executed before the next (default: the checkpoint's, 2)."),
+    temperature: float | None = typer.Option(None, help="Scale of the DDIM initial noise "
+                                             "(default: the checkpoint's, 0: deterministic; 1: "
+                                             "samples)."),
 ) -> None:
     """Closed-loop RoboPianist rollouts: policy vs IK nominal (and the expert, where the song has
     an episode); writes eval.json and eval.md."""
@@ -274,7 +279,8 @@ def eval_(
     song_list = [s.strip() for s in songs.split(",") if s.strip()] if songs else None
     result = evaluate(checkpoint, dataset, song_list, ddim_steps, no_residual, video, seed,
                       device, oracle=oracle, log=lambda m: _err.print(m, highlight=False, markup=False),
-                      jobs=jobs, split=split, out_dir=out)
+                      jobs=jobs, split=split, out_dir=out, n_act=n_act,
+                      temperature=temperature)
     _console.print(markdown_table(result), highlight=False, markup=False)
     _console.print(f"-> {out / 'eval.json'}", highlight=False, markup=False)
 

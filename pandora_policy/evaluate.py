@@ -146,7 +146,8 @@ def _sample_chunks(lanes: list[_Lane], policy: DiffusionPolicy, ddim_steps: int 
     ts = time.perf_counter()
     cond = torch.cat([policy.cond_from_frames(_window(ln.history, h.n_obs)) for ln in lanes])
     shape = (1, policy.config.n_pred, policy.config.action_dim)
-    x_init = torch.cat([torch.randn(shape, generator=ln.gen, device="cpu") for ln in lanes])
+    x_init = policy.config.temperature * torch.cat(
+        [torch.randn(shape, generator=ln.gen, device="cpu") for ln in lanes])
     y = policy.sample_normalized(cond, ddim_steps, eta, lanes[0].gen, x_init)
     y = y.float().cpu().numpy()
     pred = policy.normalizer.features["target"].unnormalize(y)
@@ -328,7 +329,10 @@ def markdown_table(result: dict) -> str:
 
     mean = result["mean"]
     methods = ((NOMINAL_NAME, "nominal"), (policy_name, "policy"), (EXPERT_NAME, "expert"))
-    lines = [f"Mean over {len(result['songs'])} song(s), DDIM {result['ddim_steps']} steps"
+    ta = f", {result['n_act']} of each chunk's steps executed" if "n_act" in result else ""
+    if result.get("temperature", 1.0):
+        ta += f", noise temperature {result['temperature']:g}"
+    lines = [f"Mean over {len(result['songs'])} song(s), DDIM {result['ddim_steps']} steps{ta}"
              + (f"; the expert's over the {mean['expert_songs']} with an episode."
                 if mean.get("expert") else "."), "", head, sep]
     lines += [row(name, mean[key]) for name, key in methods if mean.get(key)] + [""]
@@ -397,14 +401,16 @@ def _song_row(it: _Item, base: RolloutResult, pol: RolloutResult, expert: Rollou
 
 def _evaluate_items(checkpoint: str, dataset: str, items: Sequence[int | str], steps: int,
                     seed: int, device: str, use_ema: bool, oracle: str, video: bool, out: str,
-                    lanes: int, threads: int | None = None,
+                    lanes: int, n_act: int | None = None, temperature: float | None = None,
+                    threads: int | None = None,
                     log: Callable[[str], None] | None = None) -> list[dict]:
     """Rows of ``items`` evaluated in this process; policy rollouts ``lanes`` at a time in one
     DDIM batch. Module-level so that ``--jobs`` workers can run it."""
     if threads:
         torch.set_num_threads(threads)
     say = log or (lambda _m: None)
-    policy = load_policy(checkpoint, use_ema=use_ema, device=device)
+    policy = _inference(load_policy(checkpoint, use_ema=use_ema, device=device), n_act,
+                        temperature)
     reader = open_shards(dataset)
     rows = []
     with temp_midi_dir() as tmp:
@@ -428,6 +434,34 @@ def _evaluate_items(checkpoint: str, dataset: str, items: Sequence[int | str], s
                      for it, base, pol, exp, rec in zip(batch, bases, pols, experts, recs,
                                                         strict=True)]
     return rows
+
+
+def _inference(policy: DiffusionPolicy, n_act: int | None, temperature: float | None
+               ) -> DiffusionPolicy:
+    """The policy executing ``n_act`` steps of each chunk and sampling from ``temperature``
+    times the initial noise (None: the checkpoint's).
+
+    Raises:
+        PandoraError: ``n_act`` does not fit the checkpoint's prediction horizon, or the
+            temperature is negative.
+    """
+    from .data import Horizons
+
+    c = policy.config
+    if n_act is not None:
+        try:
+            Horizons(c.n_obs, c.n_pred, n_act)
+        except ValueError as e:
+            raise PandoraError(f"--n-act {n_act}: {e}; the checkpoint predicts {c.n_pred} steps "
+                               f"from {c.n_obs} observed, so give 1..{c.n_pred - c.n_obs + 1}"
+                               ) from e
+        c = dataclasses.replace(c, n_act=n_act)
+    if temperature is not None:
+        if temperature < 0:
+            raise PandoraError(f"--temperature {temperature}: give 0 (deterministic) or more")
+        c = dataclasses.replace(c, temperature=float(temperature))
+    policy.config = c
+    return policy
 
 
 def _worker_log(msg: str) -> None:
@@ -472,6 +506,8 @@ def evaluate(
     jobs: int = 1,
     batch: int = DEFAULT_BATCH_ROLLOUTS,
     split: str = ALL_SPLITS,
+    n_act: int | None = None,
+    temperature: float | None = None,
 ) -> dict:
     """Evaluates a trained run on the dataset's songs; writes eval.json and eval.md.
 
@@ -491,6 +527,10 @@ def evaluate(
         jobs: worker processes, songs split between them (1: all in this process).
         batch: policy rollouts played in lock step with one batched DDIM call per chunk.
         split: evaluate the songs of this dataset split (train, val, test; all: every song).
+        n_act: steps of each sampled chunk executed before the next is sampled (default: the
+            checkpoint's Ta); fewer re-plan more often from fresher observations.
+        temperature: scale of each chunk's initial DDIM noise (default: the checkpoint's, 0:
+            the deterministic flow from the noise distribution's centre; 1: samples).
 
     Returns:
         The eval.json content.
@@ -498,7 +538,8 @@ def evaluate(
     say = log or (lambda _m: None)
     if jobs < 1 or batch < 1:
         raise PandoraError(f"--jobs {jobs} / batch {batch}: give positive numbers")
-    policy = load_policy(checkpoint, use_ema=use_ema, device=device)
+    policy = _inference(load_policy(checkpoint, use_ema=use_ema, device=device), n_act,
+                        temperature)
     if no_residual and policy.config.residual:
         raise PandoraError(f"--no-residual: {checkpoint} was trained on residual targets; "
                            "evaluate an absolute-action run (train it with --no-residual)")
@@ -508,14 +549,17 @@ def evaluate(
     out = Path(out_dir) if out_dir is not None else Path(checkpoint) / EVAL_DIR
     kwargs = {"checkpoint": str(checkpoint), "dataset": str(dataset), "steps": steps,
               "seed": seed, "device": device, "use_ema": use_ema, "oracle": oracle,
-              "video": video, "out": str(out), "lanes": batch}
+              "video": video, "out": str(out), "lanes": batch, "n_act": policy.config.n_act,
+              "temperature": policy.config.temperature}
     if jobs > 1 and len(items) > 1:
         rows = _evaluate_parallel(min(jobs, len(items)), items, kwargs, say)
     else:
         rows = _evaluate_items(items=items, log=say, **kwargs)
     result = {
         "checkpoint": str(checkpoint), "dataset": str(dataset), "ddim_steps": steps,
-        "residual": policy.config.residual, "down_dims": list(policy.config.down_dims),
+        "n_act": policy.config.n_act, "temperature": policy.config.temperature,
+        "residual": policy.config.residual,
+        "down_dims": list(policy.config.down_dims),
         "seed": seed, "songs": rows,
         "mean": {"policy": _mean(rows, "policy"), "nominal": _mean(rows, "nominal")},
     }

@@ -318,7 +318,10 @@ def _toml_str(s: str) -> str:
 # 0.658 / 0.862 and 0.613 / 0.855 at 0.70 CPU s per s of music, against 0.704 / 0.879 and
 # 0.663 / 0.858 at 3.1 with the stage's defaults: a corpus of hundreds of songs builds faster than
 # real time per core.
-CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False}
+# The lookahead's hold release pays off where a plan holds every note (the stage's held plan);
+# on the one configured plan it only cut holds: bwv269 per-step F1 0.661 -> 0.649, bwv347
+# 0.613 -> 0.595.
+CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False, "lookahead_release": False}
 
 
 def manifest_text(pieces: list[CorpusPiece], title: str) -> str:

@@ -64,12 +64,18 @@ class RetargetConfig:
             nocturne 0.839 at 0.3, 0.865 at 0.8.
         lookahead: before each press, play the next steps on a copy of the physics with a few
             corrections and keep the best.
+        lookahead_release: the lookahead also tries letting go of the notes a hand holds when
+            one of its fingers is about to press (kept only where its rollout plays better).
+            Kept pass, per-step F1 / onset F1 off -> on: t13 0.559 / 0.889 -> 0.596 / 0.902,
+            v10 0.653 / 0.969 -> 0.724 / 0.930 (the held plan now wins), nocturne 0.646 / 0.918
+            -> 0.648 / 0.924, twinkle unchanged; about 20-30 % more CPU.
         relook_all: every pass's lookahead decides at every step. Off, a pass after the first
             keeps the corrections of the pass before and decides only where that pass missed or
             sounded a wrong onset: cheaper, but on nocturne (hold_steps 0) the learning passes
             then went 0.839 -> 0.824 -> 0.823 onset F1 with wrong onsets 9 -> 20 -> 26.
-        patience: stop the passes once this many in a row did not beat the best (count; the
-            default, as many as there are passes, never stops early). Nocturne at 10.3 mm with
+        patience: stop the passes once this many in a row did not beat the best (count). With
+            the lookahead release, 2 stops v10 and twinkle two passes early and changes no kept
+            pass of the demo and fixture songs (4 never stopped early). Nocturne at 10.3 mm with
             2 stopped after two learning passes worse than the first and kept 0.871 onset F1;
             with 1, at 9.7 / 10.3 mm it kept 0.847 / 0.871 (0.881 at 9.7 mm with all passes).
     """
@@ -97,8 +103,9 @@ class RetargetConfig:
     joint_kp: float = 0.3
     wrist_kp: float = 0.8
     lookahead: bool = True
+    lookahead_release: bool = True
     relook_all: bool = True
-    patience: int = 4
+    patience: int = 2
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""

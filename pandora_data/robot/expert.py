@@ -24,6 +24,7 @@ _DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 ste
 _LOOK_DEEPER_M = 0.005
 _LOOKAHEAD_ROUNDS = 2
 _LOOK_LIFT_M = 0.02
+_FINGERS_PER_HAND = 5
 _MPC_STEPS = 12  # forearm MPC horizon (0.6 s: longer than the servo's settling time)
 _ONLINE_LIFT_M = 0.02  # within a pass: lift a finger touching a key it must not play
 _ONLINE_SHIFT_M = 0.003
@@ -153,6 +154,7 @@ class ClosedLoopExpert:
         self._version = 0
         self.reused = 0
         self.lookahead = cfg.lookahead
+        self.release = cfg.lookahead_release
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
         self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)
@@ -385,6 +387,7 @@ class ClosedLoopExpert:
             span = slice(k, min(o + 2, len(self.led)))
             err_y = tips[ahead][fingers, 1] - g.center[self.led[o, fingers], 1]
             todo += self._candidates(k, o, fingers, span, err_y)
+            todo += self._release_holds(k, o, fingers)
         # Fingers that sounded a wrong key and start no press here: lift them (a held key is
         # let go: its onset has been scored already).
         lift = np.array(sorted(culprits - starting), dtype=np.int64)
@@ -432,6 +435,35 @@ class ClosedLoopExpert:
             self.nogate[span, fingers] = True
 
         return [deeper, aim, earlier, no_wait]
+
+
+    def _release_holds(self, k: int, o: int, fingers: np.ndarray) -> list:
+        """Letting go, from step k to the end of their holds, of the keys the hands of
+        ``fingers`` (pressing from step o) hold through o: a hand holding a note may not reach
+        its next one. Scored like any correction, so a hold is cut only where the rollout shows
+        that it costs an onset or sounds a wrong one."""
+        if not self.release:
+            return []
+        hands = {int(f) // _FINGERS_PER_HAND for f in fingers}
+        n = len(self.led)
+        ends = {}
+        for f in range(schema.NUM_FINGERS):
+            key = self.led[o, f]
+            if (f // _FINGERS_PER_HAND not in hands or f in fingers or key < 0
+                    or self.led[k, f] != key or self.onsets[k + 1:o + 1, f].any()):
+                continue
+            end = o + 1
+            while end < n and self.led[end, f] == key:
+                end += 1
+            ends[f] = end
+        if not ends:
+            return []
+
+        def release():
+            for f, end in ends.items():
+                self.mod_z[k:end, f] += _LOOK_LIFT_M
+
+        return [release]
 
 
 def _same_state(a: dict, b: dict) -> bool:

@@ -175,7 +175,8 @@ def plans(rt: Retargeter, fingertips: np.ndarray, sched: Schedule, sustain: np.n
         held = dataclasses.replace(cfg, hold_steps=cfg.held_hold_steps,
                                    lead_depth_m=cfg.held_lead_depth_m, jump_m=cfg.held_jump_m)
         if held != cfg:
-            out.append(plan_expert(rt, fingertips, sched, sustain, held))
+            out.append(dataclasses.replace(plan_expert(rt, fingertips, sched, sustain, held),
+                                           name="held"))
     return out
 
 
@@ -208,6 +209,7 @@ class ExpertPlan:
         ik: the IK result with the forearms where their planned commands take them.
         actions: (T, 45) its open-loop RoboPianist action (``action.nominal``).
         arm: the forearm MPC's ``(terms, servos, lo, hi)``, or None (open-loop forearms).
+        name: which schedule variant it is, for reports (``configured`` or ``held``).
     """
 
     targets: np.ndarray
@@ -217,6 +219,7 @@ class ExpertPlan:
     ik: Any
     actions: np.ndarray
     arm: tuple | None
+    name: str = "configured"
 
 
 def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
@@ -257,14 +260,14 @@ class Corrected:
         actions: (T, 45) the applied command (replays open loop to the same key states).
         replay: its :class:`~pandora_data.robot.env.ReplayResult`.
         best_pass: which pass it was (0 = the first).
-        plan: which plan it played (an index into the plans given to :func:`correct`).
+        plan: the plan it played (one of those given to :func:`correct`).
         history: per pass, its figures.
     """
 
     actions: np.ndarray
     replay: Any
     best_pass: int
-    plan: int = 0
+    plan: ExpertPlan
     history: list[dict] = field(default_factory=list)
 
 
@@ -305,15 +308,15 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     best: Corrected | None = None
     top = 0.0
     start = None
-    for i, plan in enumerate(plans):
-        rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log, i)
+    for plan in plans:
+        rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log)
         top = max(top, rep.metrics["onset_f1"])
         if best is None or better_pass(rep.metrics, best.replay.metrics, top):
-            best = Corrected(rep.actions, rep, len(history) - 1, plan=i)
+            best = Corrected(rep.actions, rep, len(history) - 1, plan=plan)
             start = (rep, expert)
         if _perfect(rep.metrics):
             break
-    plan = plans[best.plan]
+    plan = best.plan
     rep, expert = start
     memo = expert.memo  # the plan's online IK answers and MPC laws, for every pass
     feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
@@ -328,10 +331,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
             decide_at, keep = _trouble(rep.key_states, goal)
             corrections = tuple(np.where(keep[:, None], c, 0 * c) for c in expert.corrections)
         rep, expert = _one_pass(rt, plan, goal, cmap, memo, feedforward, corrections, decide_at,
-                                history, log, best.plan)
+                                history, log)
         top = max(top, rep.metrics["onset_f1"])
         if better_pass(rep.metrics, best.replay.metrics, top):
-            best = Corrected(rep.actions, rep, len(history) - 1, plan=best.plan)
+            best = Corrected(rep.actions, rep, len(history) - 1, plan=plan)
             stale = 0
         else:
             stale += 1
@@ -345,7 +348,7 @@ def _perfect(m: dict) -> bool:
 
 def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: dict,
               feedforward, corrections, decide_at, history: list[dict],
-              log: Callable[[str], None], index: int):
+              log: Callable[[str], None]):
     """One closed-loop replay of ``plan``; appends its figures to ``history``.
 
     Returns:
@@ -361,12 +364,12 @@ def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: di
     rep = rt.replay(plan.actions, controller=expert)
     rt.timings.online_s += time.perf_counter() - t0
     m = rep.metrics
-    history.append({**prf(m), "plan": index, "missed": int(m["onsets_missed"]),
+    history.append({**prf(m), "plan": plan.name, "missed": int(m["onsets_missed"]),
                     "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
                     "gated": expert.gated, "lookahead_corrections": expert.chosen,
                     "rollouts_reused": expert.reused,
                     "seconds": round(time.perf_counter() - t0, 2)})
-    log(f"retarget pass {len(history) - 1} (plan {index}): onset F1 {m['onset_f1']:.3f}, "
+    log(f"retarget pass {len(history) - 1} ({plan.name} plan): onset F1 {m['onset_f1']:.3f}, "
         f"F1 {m['f1']:.3f}, coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, "
         f"wrong {m['onsets_wrong']}")
     return rep, expert

@@ -116,7 +116,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     sched = schedule_presses(rt, tr["fingertips"], tr["kof"])
     candidates = plans(rt, tr["fingertips"], sched, sustain)
     kept = correct(rt, candidates, tr["goal"], log=ctx.log)
-    plan = candidates[kept.plan]
+    plan = kept.plan
     nominal_rep = rt.replay(plan.actions)  # the plan open loop: no closed-loop correction
     report = _report(rt, sched, plan, kept, nominal_rep)
     report["human_fidelity"] = _fidelity(tr, plan, kept)
@@ -196,7 +196,7 @@ def _report(rt, sched, plan, kept, nominal_rep) -> dict[str, Any]:
         "chords_rolled": sched.rolled,
         "correction_passes": len(kept.history) - 1,
         "best_pass": kept.best_pass,
-        "plan": ["configured", "held"][kept.plan],
+        "plan": kept.plan.name,
         "passes": kept.history,
         "onsets": int(rep.metrics["onsets"]),
         "onsets_hit": int(rep.metrics["onsets_hit"]),

@@ -96,3 +96,39 @@ def _ranges(scene):
 
     _, lo, hi = _action_map(scene)
     return lo, hi
+
+
+def test_lookahead_release_lets_go_of_the_pressing_hands_holds_only():
+    """The release candidate lifts the keys the pressing finger's hand already holds, to the end
+    of each hold, and nothing of the other hand, of notes struck after the decision, or of the
+    pressing finger itself."""
+    from pandora_data.robot.expert import _LOOK_LIFT_M, ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    ik = HandsIK()
+    n = 16
+    led = np.full((n, 10), -1)
+    led[0:13, 1] = 40  # right index holds through the decision
+    led[0:9, 4] = 47  # right little finger too, released sooner
+    led[5:12, 2] = 42  # right middle finger strikes after the decision step: no hold yet
+    led[6:10, 3] = 44  # right ring finger presses from step 6: the press being decided
+    led[0:14, 6] = 20  # left index holds: another hand
+    targets = np.zeros((n, 10, 3))
+    goal = np.zeros((n, 89), dtype=np.float32)
+    q_plan = np.zeros((n, ik.scene.model.nq))
+    act = np.zeros((n, 45))
+    k, o = 4, 6
+    off = ClosedLoopExpert(ik, targets, led, goal, q_plan, None,
+                           RetargetConfig(lookahead_release=False), act)
+    assert off._release_holds(k, o, np.array([3])) == []
+    expert = ClosedLoopExpert(ik, targets, led, goal, q_plan, None, RetargetConfig(), act)
+    (release,) = expert._release_holds(k, o, np.array([3]))
+    release()
+    lifted = expert.mod_z > 0
+    assert np.allclose(expert.mod_z[lifted], _LOOK_LIFT_M)
+    want = np.zeros((n, 10), dtype=bool)
+    want[k:13, 1] = True
+    want[k:9, 4] = True
+    np.testing.assert_array_equal(lifted, want)
+    # A hand holding nothing else offers no release.
+    assert expert._release_holds(k, o, np.array([6])) == []

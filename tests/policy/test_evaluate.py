@@ -52,7 +52,7 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
             assert 0.0 <= row[method][m] <= 1.0
         assert set(out["mean"][method]) == {"precision", "recall", "f1", "onset_f1"}
     chunks = row["timing"]["chunks"]
-    assert chunks == int(np.ceil(row["steps"] / 8))  # receding horizon, Ta = 8 of Tp = 16
+    assert chunks == int(np.ceil(row["steps"] / 2))  # receding horizon, Ta = 2 of Tp = 16
     md = (run / "eval" / "eval.md").read_text()
     assert "| IK nominal |" in md and "| Residual DDIM policy |" in md
     assert md == markdown_table(out)
@@ -89,6 +89,25 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
     assert 0.0 <= planned["songs"][1]["nominal"]["onset_f1"] <= 1.0
     with pytest.raises(PandoraError, match="residual"):
         evaluate(run, shards, no_residual=True)
+
+    # --n-act: re-plan every 8 steps; the nominal does not depend on it, the chunk count does.
+    slow = evaluate(run, shards, out_dir=tmp_path / "ev3", n_act=8)
+    (srow,) = slow["songs"]
+    assert slow["n_act"] == 8 and out["n_act"] == 2
+    assert srow["timing"]["chunks"] == int(np.ceil(srow["steps"] / 8))
+    assert srow["nominal"] == row["nominal"]
+    assert "8 of each chunk's steps executed" in markdown_table(slow)
+    with pytest.raises(PandoraError, match="--n-act 16"):
+        evaluate(run, shards, out_dir=tmp_path / "ev4", n_act=16)  # To - 1 + Ta > Tp
+
+    # The default temperature 0: no noise enters the chunks, so the DDIM seed does not matter.
+    assert out["temperature"] == 0.0
+    other = evaluate(run, shards, out_dir=tmp_path / "seed1", seed=1)
+    assert other["songs"][0]["policy"] == row["policy"]
+    warm = evaluate(run, shards, out_dir=tmp_path / "warm", temperature=1.0)
+    assert warm["temperature"] == 1.0 and "noise temperature 1" in markdown_table(warm)
+    with pytest.raises(PandoraError, match="--temperature"):
+        evaluate(run, shards, out_dir=tmp_path / "ev5", temperature=-1.0)
 
 
 def test_episode_midi_and_song_env_observations(song, tmp_path: Path) -> None:
@@ -195,3 +214,31 @@ def test_lock_step_rollouts_equal_single_rollouts(song, tmp_path: Path) -> None:
         assert one.chunks == both[k].chunks
         np.testing.assert_array_equal(one.record.key_states, both[k].record.key_states)
         np.testing.assert_allclose(one.record.fingertips, both[k].record.fingertips, atol=1e-4)
+
+
+def test_temperature_scales_the_initial_noise(song, tmp_path: Path) -> None:
+    """Each chunk's DDIM starts from temperature x N(0, I): zeros at 0, half the spread at 0.5."""
+    import dataclasses
+
+    shards, _ = song
+    reader = open_shards(shards)
+    cfg = PolicyConfig()
+    policy = _stub_policy(shards, True, np.zeros((cfg.n_pred, ACTION_DIM), np.float32))
+    stub = policy.sample_normalized
+    starts: list[torch.Tensor] = []
+
+    def sample(cond, steps, eta, gen, x_init):
+        starts.append(x_init.clone())
+        return stub(cond)
+
+    policy.sample_normalized = sample  # type: ignore[method-assign]
+    env = SongEnv(episode_midi(reader.episode_meta(0), tmp_path))
+    spread = {}
+    for temperature in (0.0, 0.5, 1.0):
+        policy.config = dataclasses.replace(policy.config, temperature=temperature)
+        starts.clear()
+        rollout(env, reader.episode(0)["action.nominal"], policy)
+        spread[temperature] = float(torch.cat(starts).std())
+    assert spread[0.0] == 0.0
+    assert spread[0.5] == pytest.approx(0.5 * spread[1.0], rel=1e-5)
+    assert spread[1.0] == pytest.approx(1.0, abs=0.1)
