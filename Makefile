@@ -7,10 +7,10 @@ export PYTHONWARNINGS := ignore
 DEMO_WORK := work/demo
 DEMO_SHARDS := shards/demo
 DEMO_RUN := runs/demo
-# A CPU-sized schedule (~2200 optimiser steps, a few minutes on 2 cores), with `pandora train`'s default
+# A CPU-sized schedule (~1760 optimiser steps, about 4 minutes on 2 cores), with `pandora train`'s default
 # x0 ("sample") prediction, which learns the residual far faster than epsilon prediction on such
 # schedules (README, "What to expect").
-DEMO_TRAIN := --epochs 100 --batch-size 32 --down-dims 64,128,256 --lr 1e-3
+DEMO_TRAIN := --epochs 80 --batch-size 32 --down-dims 64,128,256 --lr 1e-3
 FINETUNE := --iterations 2 --rollouts-per-iter 2
 
 .PHONY: setup setup-test demo test lint bench clean interop interop-check _interop

@@ -2,7 +2,7 @@
 
 Bare = the IK nominal replayed through the same env wrapper (physics only); policy = the residual
 DDIM policy (seed dims, untrained weights: speed only) sampling a chunk every Ta steps
-(PolicyConfig.n_act, 2 by default).
+(PolicyConfig.n_act, 8 by default).
 ratio = policy / bare. The song is robopianist's bundled twinkle-twinkle (or --midi).
 
     .venv/bin/python benchmarks/bench_rollout.py [--ddim-steps 10] [--dims 64,128,256,512]

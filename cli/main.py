@@ -259,7 +259,7 @@ def eval_(
     out: Path | None = typer.Option(None, "--out", help="Folder for eval.json and eval.md "
                                     "(default: <checkpoint>/eval)."),
     n_act: int | None = typer.Option(None, "--n-act", min=1, help="Steps of each sampled "
-                                     "chunk executed before the next (default: the checkpoint's, 2)."),
+                                     "chunk executed before the next (default: the checkpoint's, 8)."),
     temperature: float | None = typer.Option(None, help="Scale of the DDIM initial noise "
                                              "(default: the checkpoint's, 0: deterministic; 1: "
                                              "samples)."),

@@ -46,6 +46,11 @@ RESULT_FILE = "finetune.json"
 _METRICS = ("precision", "recall", "f1", "onset_f1")
 _SEED_STRIDE = 10_007  # separates the exploration noise stream from the loss noise stream
 _STYLE_HINTS_KEY = "style_hints"  # optional episode meta entry passed to the oracle
+# The exploration rollouts start DDIM from unit noise whatever the checkpoint evaluates with: the
+# reward weights re-weight samples of the policy's own distribution, not of its zero-noise flow.
+# (Neither raises the demo's F1 at 2 iterations: 0.693 -> 0.675 from zero noise, 0.671 -> 0.634
+# from unit noise on the 80-epoch demo policy.)
+_EXPLORE_TEMPERATURE = 1.0
 _EMA_MAX_DECAY = 0.99  # a fine-tune is short: a long-memory EMA would barely move
 
 
@@ -94,13 +99,20 @@ def _sample_rollout(
     Returns:
         (physics record, conds (n_chunks, C), chunks (n_chunks, Tp, A)).
     """
+    import dataclasses
+
     conds, samples = [], []
 
     def keep(cond: torch.Tensor, y: np.ndarray) -> None:
         conds.append(cond[0].cpu().numpy())
         samples.append(y)
 
-    res = rollout(env, nominal, policy, human, steps, eta, on_chunk=keep, generator=gen)
+    evaluated = policy.config
+    policy.config = dataclasses.replace(evaluated, temperature=_EXPLORE_TEMPERATURE)
+    try:
+        res = rollout(env, nominal, policy, human, steps, eta, on_chunk=keep, generator=gen)
+    finally:
+        policy.config = evaluated
     return res.record, np.stack(conds), np.stack(samples)
 
 

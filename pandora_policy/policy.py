@@ -39,9 +39,10 @@ class PolicyConfig:
 
     n_obs: int = 2
     n_pred: int = 16
-    # Steps of each chunk executed before the next is sampled. 9 unseen chorales (5-song run):
-    # mean per-step F1 0.440 executing 8, 0.455 executing 2 (README, "What to expect").
-    n_act: int = 2
+    # Steps of each chunk executed before the next is sampled. At temperature 0, re-planning every 2
+    # steps instead scored 0.461 against 0.470 per-step F1 on 9 unseen chorales and 0.559 against
+    # 0.688 for the demo policy on its own songs, at 4x the DDIM calls (README, "What to expect").
+    n_act: int = 8
     down_dims: tuple[int, ...] = SEED_DOWN_DIMS
     kernel_size: int = 5
     n_groups: int = 8
@@ -51,8 +52,9 @@ class PolicyConfig:
     ddim_steps: int = 10
     ddim_eta: float = 0.0
     # Scale of the initial DDIM noise in closed-loop rollouts (1: samples of the learnt
-    # distribution; 0: the deterministic flow from its centre). Same run, executing 2: per-step
-    # F1 / onset F1 0.455 / 0.550 at 1, 0.461 / 0.602 at 0: sampled residuals sound wrong keys.
+    # distribution; 0: the deterministic flow from its centre). Per-step F1 / onset F1 at 1 and 0:
+    # 9 unseen chorales 0.440 / 0.546 and 0.470 / 0.614; the demo policy on its own songs 0.634 /
+    # 0.682 and 0.688 / 0.716. Sampled residuals sound wrong keys.
     temperature: float = 0.0
     # x0 ("sample") prediction: on CPU schedules (hundreds to a few thousand steps) epsilon
     # prediction has not learnt the residual yet (README, "Choosing the prediction").

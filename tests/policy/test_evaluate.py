@@ -52,7 +52,7 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
             assert 0.0 <= row[method][m] <= 1.0
         assert set(out["mean"][method]) == {"precision", "recall", "f1", "onset_f1"}
     chunks = row["timing"]["chunks"]
-    assert chunks == int(np.ceil(row["steps"] / 2))  # receding horizon, Ta = 2 of Tp = 16
+    assert chunks == int(np.ceil(row["steps"] / 8))  # receding horizon, Ta = 8 of Tp = 16
     md = (run / "eval" / "eval.md").read_text()
     assert "| IK nominal |" in md and "| Residual DDIM policy |" in md
     assert md == markdown_table(out)
@@ -90,13 +90,13 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
     with pytest.raises(PandoraError, match="residual"):
         evaluate(run, shards, no_residual=True)
 
-    # --n-act: re-plan every 8 steps; the nominal does not depend on it, the chunk count does.
-    slow = evaluate(run, shards, out_dir=tmp_path / "ev3", n_act=8)
-    (srow,) = slow["songs"]
-    assert slow["n_act"] == 8 and out["n_act"] == 2
-    assert srow["timing"]["chunks"] == int(np.ceil(srow["steps"] / 8))
-    assert srow["nominal"] == row["nominal"]
-    assert "8 of each chunk's steps executed" in markdown_table(slow)
+    # --n-act: re-plan every 2 steps; the nominal does not depend on it, the chunk count does.
+    fast = evaluate(run, shards, out_dir=tmp_path / "ev3", n_act=2)
+    (frow,) = fast["songs"]
+    assert fast["n_act"] == 2 and out["n_act"] == 8
+    assert frow["timing"]["chunks"] == int(np.ceil(frow["steps"] / 2))
+    assert frow["nominal"] == row["nominal"]
+    assert "2 of each chunk's steps executed" in markdown_table(fast)
     with pytest.raises(PandoraError, match="--n-act 16"):
         evaluate(run, shards, out_dir=tmp_path / "ev4", n_act=16)  # To - 1 + Ta > Tp
 

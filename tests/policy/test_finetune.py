@@ -82,3 +82,27 @@ def pcfg_tiny():
     from pandora_policy.policy import PolicyConfig
 
     return PolicyConfig(down_dims=(32, 64), cond_embed_dim=32, step_embed_dim=16, ddim_steps=4)
+
+
+def test_exploration_rollouts_sample_from_unit_noise(monkeypatch) -> None:
+    """The reward-weighted rollouts sample the policy's distribution (temperature 1) even when the
+    checkpoint evaluates from zero noise, and the policy's own setting is restored afterwards."""
+    import types
+
+    from pandora_policy import finetune
+
+    seen = []
+
+    def fake_rollout(env, nominal, policy, *args, on_chunk=None, **kwargs):
+        seen.append(policy.config.temperature)
+        on_chunk(torch.zeros(1, 3), np.zeros((16, 45), np.float32))
+        return types.SimpleNamespace(record="record")
+
+    monkeypatch.setattr(finetune, "rollout", fake_rollout)
+    from pandora_policy.policy import PolicyConfig
+
+    policy = types.SimpleNamespace(config=PolicyConfig(temperature=0.0))
+    rec, conds, chunks = finetune._sample_rollout(None, None, policy, None, 4, 1.0,
+                                                  torch.Generator())
+    assert seen == [1.0] and rec == "record" and conds.shape == (1, 3)
+    assert policy.config.temperature == 0.0
