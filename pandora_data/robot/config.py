@@ -68,7 +68,7 @@ class RetargetConfig:
             one of its fingers is about to press (kept only where its rollout plays better).
             Kept pass, per-step F1 / onset F1 off -> on: t13 0.559 / 0.889 -> 0.596 / 0.902,
             v10 0.653 / 0.969 -> 0.724 / 0.930 (the held plan now wins), nocturne 0.646 / 0.918
-            -> 0.648 / 0.924, twinkle unchanged; about 20-30 % more CPU.
+            -> 0.648 / 0.924, twinkle unchanged; t13 costs a third more CPU.
         relook_all: every pass's lookahead decides at every step. Off, a pass after the first
             keeps the corrections of the pass before and decides only where that pass missed or
             sounded a wrong onset: cheaper, but on nocturne (hold_steps 0) the learning passes
