@@ -436,7 +436,6 @@ class ClosedLoopExpert:
 
         return [deeper, aim, earlier, no_wait]
 
-
     def _release_holds(self, k: int, o: int, fingers: np.ndarray) -> list:
         """Letting go, from step k to the end of their holds, of the keys the hands of
         ``fingers`` (pressing from step o) hold through o: a hand holding a note may not reach
@@ -444,18 +443,16 @@ class ClosedLoopExpert:
         that it costs an onset or sounds a wrong one."""
         if not self.release:
             return []
+        from pandora_data.robot.plan import press_end
+
         hands = {int(f) // _FINGERS_PER_HAND for f in fingers}
-        n = len(self.led)
         ends = {}
         for f in range(schema.NUM_FINGERS):
             key = self.led[o, f]
             if (f // _FINGERS_PER_HAND not in hands or f in fingers or key < 0
                     or self.led[k, f] != key or self.onsets[k + 1:o + 1, f].any()):
                 continue
-            end = o + 1
-            while end < n and self.led[end, f] == key:
-                end += 1
-            ends[f] = end
+            ends[f] = press_end(self.led, o, f)
         if not ends:
             return []
 
