@@ -143,6 +143,9 @@ def run_app(app: typer.Typer) -> None:
     except ImportError:
         from click import exceptions as cx
 
+    from pandora_data import interrupts
+
+    interrupts.install()
     try:
         rv = app(standalone_mode=False)
     except cx.NoArgsIsHelpError as e:

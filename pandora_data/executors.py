@@ -20,6 +20,7 @@ from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from pandora_data import interrupts
 from pandora_data.errors import Interrupted
 from pandora_data.manifest import Song
 
@@ -88,6 +89,7 @@ class LocalExecutor:
                 for s in songs:
                     prog.start_song(s.id)
                     results.append(run_song(s, workdir, stages, options, force, prog.queue))
+                    interrupts.check()
                     prog.drain()
                     prog.finish_song(s.id, results[-1].ok)
                 return results
@@ -103,6 +105,7 @@ class LocalExecutor:
                 pending = set(futs)
                 while pending:
                     done, pending = wait(pending, timeout=_POLL_S)
+                    interrupts.check()  # a SIGINT swallowed by a finalizer still stops the pool
                     prog.drain()
                     for f in done:
                         r = f.result()

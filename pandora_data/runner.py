@@ -27,6 +27,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
+from pandora_data import interrupts
 from pandora_data.config import build_config
 from pandora_data.errors import Interrupted, PandoraError, SongBusy
 from pandora_data.executors import Executor, LocalExecutor, SongResult
@@ -274,6 +275,7 @@ def _run_song(song: Song, workdir: str, stages: Sequence[str], options: dict, fo
             print(msg)
 
     def progress(desc: str, total: int | None, advance: int) -> None:
+        interrupts.check()  # stop at the next report of progress, even if the SIGINT was lost
         if queue is not None:
             queue.put(("progress", song.id, desc, total, advance))
 

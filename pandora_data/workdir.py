@@ -33,6 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pandora_data import interrupts
+
 _HASH_CHUNK_BYTES = 1 << 20
 _TMP_PREFIX = ".tmp-"
 _FILE_MODE = 0o666  # like open(): the user's umask decides, not mkstemp's private 0600
@@ -157,6 +159,7 @@ def atomic_path(dest: Path | str) -> Iterator[Path]:
         yield tmp_path
         if tmp_path.exists():
             os.chmod(tmp_path, _FILE_MODE & ~_umask())
+        interrupts.check()  # a Ctrl-C swallowed during the work must not commit it
         os.replace(tmp_path, dest)
     finally:
         if tmp_path.exists():

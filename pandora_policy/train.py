@@ -31,6 +31,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
+from pandora_data import interrupts
 from pandora_data.errors import PandoraError
 from pandora_data.workdir import atomic_path, write_json
 
@@ -418,7 +419,9 @@ def train(
         while s.step < s.total and s.epoch < cfg.epochs:
             _run_epoch(s, pr, autocast)
     except KeyboardInterrupt:
-        # Ctrl-C: keep what was learnt so far; `--resume` continues from this very batch.
+        # Ctrl-C: keep what was learnt so far; `--resume` continues from this very batch. The
+        # interrupt is handled here, so the save it asks for may commit.
+        interrupts.reset()
         if not s.d.enabled:
             _checkpoint(s, s.epoch, pr.done_in_epoch)
         raise

@@ -25,7 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pandora_data import schema
+from pandora_data import interrupts, schema
 from pandora_data.dataset import layout, splits
 from pandora_data.dataset.stats import RunningStats
 from pandora_data.errors import PandoraError
@@ -138,6 +138,7 @@ def _check_out(out: Path) -> None:
 
 def _swap_into_place(tmp: Path, out: Path) -> None:
     """Renames the finished ``tmp`` folder onto ``out`` (replacing an older dataset there)."""
+    interrupts.check()
     if not out.exists():
         os.replace(tmp, out)
         return
