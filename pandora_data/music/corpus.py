@@ -314,14 +314,21 @@ def _toml_str(s: str) -> str:
 
 # The retarget options a corpus manifest gives every song ([defaults.options.retarget]): the
 # closed-loop pass with the physics lookahead, without the learning passes or the second ("held")
-# plan. On bach/bwv269 and bach/bwv347 (2-core CPU) the expert scores per-step F1 / onset F1
-# 0.658 / 0.862 and 0.613 / 0.855 at 0.70 CPU s per s of music, against 0.704 / 0.879 and
+# plan. On bach/bwv269 and bach/bwv347 (2-core CPU, 2026-12-15) the expert scored per-step F1 /
+# onset F1 0.658 / 0.862 and 0.613 / 0.855 at 0.70 CPU s per s of music, against 0.704 / 0.879 and
 # 0.663 / 0.858 at 3.1 with the stage's defaults: a corpus of hundreds of songs builds faster than
 # real time per core.
+# Four-part chorales are legato: each hand holds one voice while its other voice moves, and the
+# stage's leap rule (``jump_m``) let go of a hold whenever the hand's next onset lay 6 cm away.
+# Here holds are let go only where the plan's IK cannot keep them on their keys
+# (``hold_tol_mm``). On the first 8 chorales of bach.toml (2026-12-19) that raised mean per-step
+# F1 from 0.613 to 0.680 (every song gained) and coverage from 0.496 to 0.577, and lowered onset F1
+# from 0.870 to 0.844 (7 of 8 lost), for a fifth more CPU.
 # The lookahead's hold release pays off where a plan holds every note (the stage's held plan);
 # on the one configured plan it only cut holds: bwv269 per-step F1 0.661 -> 0.649, bwv347
-# 0.613 -> 0.595.
-CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False, "lookahead_release": False}
+# 0.613 -> 0.595 (with the holds kept as here: 0.743 / 0.842 -> 0.717 / 0.854 on bwv269).
+CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False, "lookahead_release": False,
+                           "jump_m": 1.0, "hold_tol_mm": 6.0}
 
 
 def manifest_text(pieces: list[CorpusPiece], title: str) -> str:
@@ -329,9 +336,10 @@ def manifest_text(pieces: list[CorpusPiece], title: str) -> str:
     (:data:`CORPUS_RETARGET_OPTIONS`) as every song's defaults."""
     lines = [f"# {title}", "# Written by `pandora-data corpus`; every song is MIDI-only "
              f"({MUSIC21_SCHEME}<corpus path>).", "",
-             "# Every song's retarget: one closed-loop pass with the physics lookahead (about 4x",
-             "# cheaper than the stage's defaults, per-step F1 ~0.05 lower). Delete this table,",
-             "# or override a field with --set retarget.<field>=..., for the full passes.",
+             "# Every song's retarget: one closed-loop pass with the physics lookahead, holds let go",
+             "# only where the IK cannot keep them (about 3x cheaper than the stage's defaults;",
+             "# per-step F1 about as high, onset F1 about 0.03 lower). Delete this table, or",
+             "# override a field with --set retarget.<field>=..., for the full passes.",
              "[defaults.options.retarget]"]
     lines += [f"{k} = {str(v).lower() if isinstance(v, bool) else v}"
               for k, v in CORPUS_RETARGET_OPTIONS.items()] + [""]

@@ -78,6 +78,12 @@ class RetargetConfig:
             pass of the demo and fixture songs (4 never stopped early). Nocturne at 10.3 mm with
             2 stopped after two learning passes worse than the first and kept 0.871 onset F1;
             with 1, at 9.7 / 10.3 mm it kept 0.847 / 0.871 (0.881 at 9.7 mm with all passes).
+        hold_tol_mm: let go of a hold only where the plan's IK (forearms free) leaves its
+            fingertip this far from its key (mm; :func:`~pandora_data.robot.plan.infeasible_holds`),
+            with ``jump_m`` large so that leaps alone cut nothing; None: off. It trades onsets for
+            holds: nocturne's first pass (per-step F1 / onset F1) 0.575 / 0.877 off, 0.648 / 0.807
+            at 6 mm with ``jump_m`` 1, so the stage's defaults keep it off; the corpus preset
+            (one pass, legato chorales) turns it on (:mod:`pandora_data.music.corpus`).
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -106,6 +112,7 @@ class RetargetConfig:
     lookahead_release: bool = True
     relook_all: bool = True
     patience: int = 2
+    hold_tol_mm: float | None = None
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""
@@ -131,6 +138,7 @@ class RetargetConfig:
             "gate_mm": self.gate_mm >= 0.0,
             "joint_kp": 0.0 <= self.joint_kp <= 5.0,
             "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,
+            "hold_tol_mm": self.hold_tol_mm is None or self.hold_tol_mm > 0.0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -110,14 +110,15 @@ def _calm(led: np.ndarray) -> np.ndarray:
     return out
 
 
-def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig,
+                   cut: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robot targets for the corrected expert: led press schedule, releases, approaches.
 
     Args:
         fingertips: (T, 10, 3) human (or planner's) fingertips, piano frame (m); NaN unknown.
         kof: (T, 10) key each finger plays per step in the goal's timing (-1 none).
         cfg: the retarget options (lead, hold, press depth, clearance, hand scale, speed).
+        cut: (T, 10) bool, steps of held presses to let go of (:func:`infeasible_holds`), or None.
 
     Returns:
         (targets (T, 10, 3), led key_of_finger (T, 10), guided (T, 10) bool: the approach and
@@ -128,6 +129,8 @@ def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig
     base = cfg.lead_steps
     led = release_for_jumps(lead_schedule(kof, base, cfg.hold_steps, cfg.hold_near_m),
                             cfg.transport_speed, jump_m=cfg.jump_m)
+    if cut is not None:
+        led = np.where(cut, -1, led)
     targets = robot_targets(fingertips, led, press_depth_m=cfg.press_depth_m,
                             clearance_m=cfg.clearance_m, hand_scale=cfg.hand_scale)
     hover = led < 0
@@ -204,6 +207,33 @@ def approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
             targets[s, f, 2] = g.top_z[k] + _APPROACH_M
             guided[s, f] = True
     return guided
+
+def infeasible_holds(led: np.ndarray, error: np.ndarray, tol_m: float) -> np.ndarray:
+    """The steps of held presses the IK could not keep on their keys, to the end of each hold.
+
+    A hold (the press's steps after its first ``_MIN_HOLD_STEPS``) whose fingertip the IK leaves
+    more than ``tol_m`` from its target has been pulled off by the hand's other presses (a
+    leap, a wide chord): from that step on it is let go, so the IK meets the others exactly.
+    Where holding costs nothing the key is held to its end, whatever the distance to the hand's
+    next onset (:func:`release_for_jumps` cuts by distance alone).
+
+    Args:
+        led: (T, 10) the press schedule the IK solved (-1 none).
+        error: (T, 10) that IK's fingertip errors (m; NaN no target).
+        tol_m: largest error a hold keeps (m).
+
+    Returns:
+        (T, 10) bool, the steps to let go of.
+    """
+    cut = np.zeros(led.shape, dtype=bool)
+    bad = np.nan_to_num(error, nan=0.0) > tol_m
+    for t, f in np.argwhere(press_starts(led)):
+        end = press_end(led, int(t), int(f))
+        late = np.nonzero(bad[t + _MIN_HOLD_STEPS:end, f])[0]
+        if len(late):
+            cut[t + _MIN_HOLD_STEPS + late[0]:end, f] = True
+    return cut
+
 
 def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONTROL_TIMESTEP_S,
                       jump_m: float = _JUMP_M) -> np.ndarray:

@@ -25,7 +25,14 @@ import numpy as np
 from pandora_data import schema
 from pandora_data.robot.action import FOREARM_ACTIONS
 from pandora_data.robot.config import RetargetConfig
-from pandora_data.robot.plan import APPROACH_STEPS, expert_targets, hand_over, ik_masks, press_end
+from pandora_data.robot.plan import (
+    APPROACH_STEPS,
+    expert_targets,
+    hand_over,
+    ik_masks,
+    infeasible_holds,
+    press_end,
+)
 from pandora_data.robot.schedule import press_starts
 
 _DROP_CHECK_STEPS = 3  # nocturne: 16 presses dropped with 2 (onset F1 0.724), 10 with 3 (0.731)
@@ -242,6 +249,12 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
     rt.progress("retarget expert IK", n, 0)
     checked = sched.checked if own else None  # the check solved the retargeter's own plan
     free = checked if checked is not None else rt.solve(targets, clear, weights)
+    if cfg.hold_tol_mm is not None:
+        cut = infeasible_holds(led, free.error, cfg.hold_tol_mm * 1e-3)
+        if cut.any():
+            targets, led, guided = expert_targets(fingertips, sched.kof, cfg, cut)
+            clear, weights = ik_masks(led, guided, cfg)
+            free = rt.solve(targets, clear, weights)
     fixed, arm_u, terms = servo_forearm(free.qpos, led, guided, rt.forearm_qpos, rt.servos,
                                         rt.arm_lo, rt.arm_hi)
     res = rt.solve(targets, clear, weights, fixed=fixed)

@@ -118,6 +118,38 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
     assert (out[6:12, 9] == -1).all()
 
 
+def test_infeasible_holds_lets_go_only_from_where_the_ik_loses_the_key():
+    from pandora_data.piano import pitch_to_key
+    from pandora_data.robot.config import RetargetConfig
+    from pandora_data.robot.plan import _MIN_HOLD_STEPS, expert_targets, infeasible_holds
+
+    led = np.full((30, 10), -1)
+    bass, chord = pitch_to_key(36), pitch_to_key(55)
+    led[0:20, 9] = bass  # a long hold ...
+    led[12:20, 5] = chord  # ... and a press the hand makes while holding it
+    led[2:9, 4] = pitch_to_key(72)  # the other hand: short, its error early only
+    error = np.full((30, 10), np.nan)
+    error[led >= 0] = 0.001
+    error[14:16, 9] = 0.009  # the IK pulls the held finger off its key at step 14
+    error[17, 9] = 0.002  # ... and gets it back: the hold is not resumed
+    error[2:2 + _MIN_HOLD_STEPS, 4] = 0.02  # the press's first steps: never cut
+    cut = infeasible_holds(led, error, tol_m=0.006)
+    assert cut[14:20, 9].all() and not cut[:14, 9].any() and not cut[20:, 9].any()
+    assert not cut[:, 4].any() and not cut[:, 5].any()
+    assert cut.sum() == 6
+    assert not infeasible_holds(led, error, tol_m=0.01).any()
+    # The plan drops those steps from the schedule, and only those.
+    kof = np.full((30, 10), -1)
+    kof[1:21, 9] = bass  # goal timing: expert_targets leads it by lead_steps (1)
+    kof[13:21, 5] = chord
+    tips = np.zeros((30, 10, 3))
+    cfg = RetargetConfig(jump_m=1.0)
+    _, free, _ = expert_targets(tips, kof, cfg)
+    _, held, _ = expert_targets(tips, kof, cfg, cut)
+    assert (held[cut] == -1).all() and (held[~cut] == free[~cut]).all()
+    assert (free[cut] == bass).all()
+
+
 def test_servo_forearm_moves_during_free_time_and_arrives():
     """A 15 cm leap of the left forearm between two presses: commanded early, there on time."""
     from pandora_data.robot.scene import hands_scene
