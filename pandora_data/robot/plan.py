@@ -7,6 +7,8 @@ IK targets of the retarget stage (:mod:`pandora_data.stages.retarget`):
 * :func:`lead_schedule`: presses start ``lead_steps`` before the goal onset and are held
   ``hold_steps`` past the goal release (a key commanded up at step t is already up after it).
 * :func:`release_for_jumps`: holds that would keep a hand from leaping to its next onset end early.
+* :func:`infeasible_holds`: with ``retarget.hold_tol_mm``, holds the plan's IK cannot keep on
+  their keys are let go too (with ``jump_m`` large: in place of the leap rule).
 * :func:`hand_over`: a press one hand cannot reach goes to the other hand's free thumb, or the
   chord is rolled within the onset tolerance.
 * :func:`expert_targets`: pressing fingertips on their keys at the press depth, the others above
@@ -207,6 +209,7 @@ def approach_and_lift(targets: np.ndarray, led: np.ndarray, g) -> np.ndarray:
             targets[s, f, 2] = g.top_z[k] + _APPROACH_M
             guided[s, f] = True
     return guided
+
 
 def infeasible_holds(led: np.ndarray, error: np.ndarray, tol_m: float) -> np.ndarray:
     """The steps of held presses the IK could not keep on their keys, to the end of each hold.
