@@ -217,6 +217,8 @@ class ExpertPlan:
         actions: (T, 45) its open-loop RoboPianist action (``action.nominal``).
         arm: the forearm MPC's ``(terms, servos, lo, hi)``, or None (open-loop forearms).
         name: which schedule variant it is, for reports (``configured`` or ``held``).
+        holds_cut: held steps let go because the IK could not keep them on their keys
+            (``retarget.hold_tol_mm``; count of finger-steps).
     """
 
     targets: np.ndarray
@@ -227,6 +229,7 @@ class ExpertPlan:
     actions: np.ndarray
     arm: tuple | None
     name: str = "configured"
+    holds_cut: int = 0
 
 
 def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
@@ -249,6 +252,7 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
     rt.progress("retarget expert IK", n, 0)
     checked = sched.checked if own else None  # the check solved the retargeter's own plan
     free = checked if checked is not None else rt.solve(targets, clear, weights)
+    cut = np.zeros(led.shape, dtype=bool)
     if cfg.hold_tol_mm is not None:
         cut = infeasible_holds(led, free.error, cfg.hold_tol_mm * 1e-3)
         if cut.any():
@@ -262,7 +266,7 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
     act = rt.to_actions(res.qpos, sustain)
     act[:, FOREARM_ACTIONS] = arm_u
     arm = (terms, rt.servos, rt.arm_lo, rt.arm_hi) if cfg.forearm_mpc else None
-    return ExpertPlan(targets, led, guided, clear, res, act, arm)
+    return ExpertPlan(targets, led, guided, clear, res, act, arm, holds_cut=int(cut.sum()))
 
 
 @dataclass

@@ -197,6 +197,7 @@ def _report(rt, sched, plan, kept, nominal_rep) -> dict[str, Any]:
         "correction_passes": len(kept.history) - 1,
         "best_pass": kept.best_pass,
         "plan": kept.plan.name,
+        "hold_steps_let_go_by_ik": kept.plan.holds_cut,
         "passes": kept.history,
         "onsets": int(rep.metrics["onsets"]),
         "onsets_hit": int(rep.metrics["onsets_hit"]),

@@ -54,6 +54,7 @@ def test_stage_writes_episode_and_report(song_dir):
     _, meta = tables.read_table(song_dir.episode)
     assert meta["replay"] == report["replay"]  # the episode carries its figures (for info)
     assert report["plan"] in ("configured", "held")
+    assert report["hold_steps_let_go_by_ik"] == 0  # retarget.hold_tol_mm is off by default
     assert set(report["ik_error_mm"]) == {"median", "p95"}
     assert report["ik_error_mm"]["median"] < 2.0
     assert report["correction_passes"] <= 1
@@ -79,6 +80,22 @@ def test_stage_writes_episode_and_report(song_dir):
     assert again.metrics["onset_f1"] == pytest.approx(report["replay"]["onset_f1"], abs=1e-4)
     # A second run with the same inputs is skipped by hash.
     assert run_stage("retarget", ctx)["skipped"] is True
+
+
+def test_holds_the_ik_cannot_keep_are_let_go_and_counted(song_dir):
+    # A tolerance below any IK residual: every hold past its first steps is let go.
+    ctx = StageContext(song=Song(id="scale", midi=str(song_dir.aligned_midi)), wd=song_dir,
+                       options={"retarget.correction_passes": 0, "retarget.held_plan": False,
+                                "retarget.jump_m": 1.0, "retarget.hold_tol_mm": 1e-6})
+    report = run_stage("retarget", ctx)
+    assert report["hold_steps_let_go_by_ik"] > 0
+    extra, _ = tables.read_table(song_dir.root / "retarget_extra.parquet")
+    led = np.asarray(extra["led_key_of_finger"])
+    from pandora_data.robot.plan import _MIN_HOLD_STEPS
+    from pandora_data.robot.schedule import press_starts
+
+    for t, f in np.argwhere(press_starts(led)):  # no press is held past its first steps
+        assert (led[t:t + _MIN_HOLD_STEPS + 1, f] == led[t, f]).sum() <= _MIN_HOLD_STEPS
 
 
 def test_bad_trajectory_is_one_clear_error(song_dir):
