@@ -252,10 +252,11 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
     rt.progress("retarget expert IK", n, 0)
     checked = sched.checked if own else None  # the check solved the retargeter's own plan
     free = checked if checked is not None else rt.solve(targets, clear, weights)
-    cut = np.zeros(led.shape, dtype=bool)
+    holds_cut = 0
     if cfg.hold_tol_mm is not None:
         cut = infeasible_holds(led, free.error, cfg.hold_tol_mm * 1e-3)
-        if cut.any():
+        holds_cut = int(cut.sum())
+        if holds_cut:
             targets, led, guided = expert_targets(fingertips, sched.kof, cfg, cut)
             clear, weights = ik_masks(led, guided, cfg)
             free = rt.solve(targets, clear, weights)
@@ -266,7 +267,7 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
     act = rt.to_actions(res.qpos, sustain)
     act[:, FOREARM_ACTIONS] = arm_u
     arm = (terms, rt.servos, rt.arm_lo, rt.arm_hi) if cfg.forearm_mpc else None
-    return ExpertPlan(targets, led, guided, clear, res, act, arm, holds_cut=int(cut.sum()))
+    return ExpertPlan(targets, led, guided, clear, res, act, arm, holds_cut=holds_cut)
 
 
 @dataclass

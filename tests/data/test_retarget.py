@@ -89,10 +89,12 @@ def test_holds_the_ik_cannot_keep_are_let_go_and_counted(song_dir):
                                 "retarget.jump_m": 1.0, "retarget.hold_tol_mm": 1e-6})
     report = run_stage("retarget", ctx)
     assert report["hold_steps_let_go_by_ik"] > 0
-    extra, _ = tables.read_table(song_dir.root / "retarget_extra.parquet")
-    led = np.asarray(extra["led_key_of_finger"])
     from pandora_data.robot.plan import _MIN_HOLD_STEPS
     from pandora_data.robot.schedule import press_starts
+    from pandora_data.stages import retarget
+
+    extra, _ = tables.read_table(retarget.extra_path(ctx))
+    led = np.asarray(extra["led_key_of_finger"])
 
     for t, f in np.argwhere(press_starts(led)):  # no press is held past its first steps
         assert (led[t:t + _MIN_HOLD_STEPS + 1, f] == led[t, f]).sum() <= _MIN_HOLD_STEPS
