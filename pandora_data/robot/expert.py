@@ -153,6 +153,7 @@ class ClosedLoopExpert:
         self._shadow = None
         self._version = 0
         self.reused = 0
+        self.pruned = 0  # candidate rollouts stopped once they could not beat the best
         self.lookahead = cfg.lookahead
         self.release = cfg.lookahead_release
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
@@ -288,7 +289,8 @@ class ClosedLoopExpert:
                 deep[f] = _ONLINE_DEEPER_M
         st["lift"], st["shift"], st["deep"] = lift, shift, deep
 
-    def _rollout(self, k: int, base: bool = False) -> tuple[int, list[np.ndarray], set[int], bool]:
+    def _rollout(self, k: int, base: bool = False,
+                 bound: int | None = None) -> tuple[int, list[np.ndarray], set[int], bool]:
         """Plays steps k.. on the physics copy.
 
         With ``base`` (the uncorrected rollout of each step), the window is kept, and the next
@@ -297,16 +299,26 @@ class ClosedLoopExpert:
         k went as its rollout predicted and no correction was chosen, the rollout from k + 1
         equals that window's last steps plus one more step.
 
+        With ``bound`` (a candidate's rollout, which is kept only if it scores above the best so
+        far), the rollout stops as soon as its score can no longer exceed ``bound``: a sounded
+        key stays sounded and a goal onset whose tolerance has passed stays missed, so the
+        onsets still reachable minus the wrong ones already sounded bound the final score. Its
+        returned score is then that bound (at most ``bound``), which changes no choice.
+
         Returns:
-            (onsets hit minus wrong onsets, fingertips after each step k.., the fingers that
-            touched the wrongly sounded keys, whether the window went perfectly).
+            (onsets hit minus wrong onsets, or the bound it stopped at; fingertips after each
+            step k..; the fingers that touched the wrongly sounded keys; whether the window went
+            perfectly).
         """
         import copy
 
-        saved = copy.deepcopy(self.state)
-        resolves = self.resolves
         sim = self.sim
         end = min(k + LOOKAHEAD_STEPS, len(self.goal))
+        goals = self._goal_window(k, end)
+        if bound is not None and len(goals) <= bound:
+            return len(goals), [], set(), False
+        saved = copy.deepcopy(self.state)
+        resolves = self.resolves
         steps = self._reuse(k) if base else None
         if steps is None:
             sim.load()
@@ -320,6 +332,13 @@ class ClosedLoopExpert:
             played = [(s, int(key), {f for kk, f in touches if kk == key}) for key in new]
             snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state))
             steps.append((played, sim.tips(), snap))
+            if bound is not None and s + 1 < end:
+                reachable = self._reachable(goals, steps, s)
+                if reachable <= bound:
+                    self.state = saved
+                    self.resolves = resolves
+                    self.pruned += 1
+                    return reachable, [], set(), False
         if base:
             import mujoco
 
@@ -350,21 +369,39 @@ class ClosedLoopExpert:
         self.reused += 1
         return steps[1:]
 
+    def _goal_window(self, k: int, end: int) -> list[tuple[int, int]]:
+        """(step, key) of the goal onsets a rollout from k to ``end`` is scored on."""
+        tol = ONSET_TOLERANCE_STEPS
+        return [(int(t) + k + 1, int(key))
+                for t, key in np.argwhere(self.goal_onsets[k + 1:max(end - tol, k + 1)])]
+
+    def _wrong(self, played: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        """The sounded (step, key) onsets that match no goal onset within the tolerance."""
+        tol = ONSET_TOLERANCE_STEPS
+        return [(ps, pk) for ps, pk in played
+                if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
+
+    def _reachable(self, goals: list[tuple[int, int]], steps: list, s: int) -> int:
+        """The best score a rollout can still reach after playing its ``steps`` up to step s:
+        the goal onsets hit or still within reach of a later step, minus the wrong onsets."""
+        tol = ONSET_TOLERANCE_STEPS
+        played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
+        reach = sum(t + tol > s or any(key == pk and abs(ps - t) <= tol for ps, pk in played)
+                    for t, key in goals)
+        return reach - len(self._wrong(played))
+
     def _score(self, k: int, end: int, steps: list) -> tuple[int, list[np.ndarray], set[int], bool]:
         played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
         touched = {(ps, pk): fs for step in steps for ps, pk, fs in step[0]}
         tips = [step[1] for step in steps]
         tol = ONSET_TOLERANCE_STEPS
-        hits = goals = 0
-        for t, key in np.argwhere(self.goal_onsets[k + 1:max(end - tol, k + 1)]):
-            t += k + 1
-            goals += 1
-            hits += any(key == pk and abs(ps - t) <= tol for ps, pk in played)
-        wrong = [(ps, pk) for ps, pk in played
-                 if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
+        goals = self._goal_window(k, end)
+        hits = sum(any(key == pk and abs(ps - t) <= tol for ps, pk in played)
+                   for t, key in goals)
+        wrong = self._wrong(played)
         culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
         tips += [tips[-1]] * (LOOKAHEAD_STEPS - len(tips))
-        return hits - len(wrong), tips, culprits, hits == goals and not wrong
+        return hits - len(wrong), tips, culprits, hits == len(goals) and not wrong
 
     def _decide(self, k: int) -> None:
         """Chooses corrections for the fingers that start pressing at steps k + 1 and k + 2."""
@@ -405,7 +442,7 @@ class ClosedLoopExpert:
             for fn in todo:
                 saved = (self.mod_z.copy(), self.mod_y.copy(), self.nogate.copy())
                 fn()
-                score = self._rollout(k)[0]
+                score = self._rollout(k, bound=best)[0]
                 self.mod_z, self.mod_y, self.nogate = saved
                 if score > best:
                     best, best_fn = score, fn

@@ -385,7 +385,7 @@ def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: di
     history.append({**prf(m), "plan": plan.name, "missed": int(m["onsets_missed"]),
                     "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
                     "gated": expert.gated, "lookahead_corrections": expert.chosen,
-                    "rollouts_reused": expert.reused,
+                    "rollouts_reused": expert.reused, "rollouts_pruned": expert.pruned,
                     "seconds": round(time.perf_counter() - t0, 2)})
     log(f"retarget pass {len(history) - 1} ({plan.name} plan): onset F1 {m['onset_f1']:.3f}, "
         f"F1 {m['f1']:.3f}, coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, "

@@ -132,3 +132,41 @@ def test_lookahead_release_lets_go_of_the_pressing_hands_holds_only():
     np.testing.assert_array_equal(lifted, want)
     # A hand holding nothing else offers no release.
     assert expert._release_holds(k, o, np.array([6])) == []
+
+
+def test_reachable_bounds_the_rollout_score_from_what_is_already_played():
+    """The bound counts goal onsets hit or still within the tolerance of a later step, minus the
+    wrong onsets already sounded; it never falls below the score the full rollout reaches."""
+    from pandora_data.metrics import ONSET_TOLERANCE_STEPS as tol
+    from pandora_data.robot.expert import LOOKAHEAD_STEPS, ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    ik = HandsIK()
+    n = 20
+    goal = np.zeros((n, 89), dtype=np.float32)
+    goal[2:6, 40] = 1.0  # onset at step 2
+    goal[3:8, 50] = 1.0  # onset at step 3
+    expert = ClosedLoopExpert(ik, np.zeros((n, 10, 3)), np.full((n, 10), -1), goal,
+                              np.zeros((n, ik.scene.model.nq)), None, RetargetConfig(),
+                              np.zeros((n, 45)))
+    k = 0
+    end = k + LOOKAHEAD_STEPS
+    goals = expert._goal_window(k, end)
+    assert goals == [(2, 40), (3, 50)]
+
+    def steps(*played):  # one rollout step per entry: the (key, ...) it sounded
+        return [([(k + i, key, {1}) for key in keys], np.zeros((10, 3)), None)
+                for i, keys in enumerate(played)]
+
+    # Nothing sounded yet after step 0: both onsets are still reachable.
+    assert expert._reachable(goals, steps(()), 0) == 2
+    # Step 2 + tol has passed without key 40: that onset is lost for good.
+    s = 2 + tol
+    assert expert._reachable(goals, steps(*[()] * (s + 1)), s) == 1
+    # Key 40 sounded in time keeps its onset; a key no goal asks for costs one.
+    played = steps((), (), (40, 70))
+    assert expert._reachable(goals, played, 2) == 2 - 1
+    # The bound holds the final score: the same steps scored as a whole rollout.
+    full = played + steps((), (), (), (50,), ())[3:]
+    assert expert._score(k, end, full)[0] <= expert._reachable(goals, played, 2)
+

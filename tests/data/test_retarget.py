@@ -334,3 +334,35 @@ def test_the_kept_pass_holds_its_notes_without_losing_onsets_or_adding_wrong_one
     assert not better_pass(m(0.90, 0.70, wrong=5), kept, 0.90)  # held longer with stray notes
     assert better_pass(m(0.93, 0.50), kept, 0.93)  # clearly more onsets
     assert not better_pass(m(0.90, 0.59), kept, 0.90)
+
+
+def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
+    """Stopping a candidate's rollout once it cannot beat the best is exact: the pass applies the
+    same actions as with every rollout played to its end."""
+    from pandora_data.robot.expert import ClosedLoopExpert
+
+    src = tmp_path / "chords.mid"
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    for i, chord in enumerate(((60, 64, 67), (62, 65, 69), (64, 67, 71), (60, 65, 69))):
+        for p in chord:
+            inst.notes.append(pretty_midi.Note(80, p, 0.5 + 0.3 * i, 0.75 + 0.3 * i))
+    pm.instruments.append(inst)
+    pm.write(str(src))
+
+    def run(name: str) -> tuple[np.ndarray, dict]:
+        wd = SongDir.of(tmp_path / name, "chords")
+        write_demo_song(wd.root, src)
+        ctx = StageContext(song=Song(id="chords", midi=str(wd.aligned_midi)), wd=wd,
+                           options={"retarget.correction_passes": 0,
+                                    "retarget.held_plan": False})
+        report = run_stage("retarget", ctx)
+        ep, _ = tables.read_table(wd.episode)
+        return ep["action"], report["passes"][0]
+
+    actions, first = run("pruned")
+    monkeypatch.setattr(ClosedLoopExpert, "_reachable", lambda self, goals, steps, s: 10**9)
+    full_actions, full = run("full")
+    assert full["rollouts_pruned"] == 0 and first["rollouts_pruned"] > 0
+    assert first["lookahead_corrections"] == full["lookahead_corrections"]
+    np.testing.assert_array_equal(actions, full_actions)
