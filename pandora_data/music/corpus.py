@@ -327,8 +327,14 @@ def _toml_str(s: str) -> str:
 # The lookahead's hold release pays off where a plan holds every note (the stage's held plan);
 # on the one configured plan it only cut holds: bwv269 per-step F1 0.661 -> 0.649, bwv347
 # 0.613 -> 0.595 (with the holds kept as here: 0.743 / 0.842 -> 0.717 / 0.854 on bwv269).
+# The closed loop then holds the kept notes down better with the tracking-error integral
+# (``joint_ki``) and the lookahead's deeper press of a bouncing hold (``lookahead_hold_down``):
+# on the same 8 chorales (2026-12-19) per-step F1 0.680 -> 0.720 (all 8 higher), onset F1 0.844
+# -> 0.857 (6 of 8 higher), coverage 0.577 -> 0.636, wrong onsets 33.4 -> 31.6 per song, for a
+# sixth more CPU (0.57 -> 0.67 CPU s per s of music that day).
 CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False, "lookahead_release": False,
-                           "jump_m": 1.0, "hold_tol_mm": 6.0}
+                           "jump_m": 1.0, "hold_tol_mm": 6.0, "joint_ki": 0.3,
+                           "lookahead_hold_down": True}
 
 
 def manifest_text(pieces: list[CorpusPiece], title: str) -> str:
@@ -337,9 +343,9 @@ def manifest_text(pieces: list[CorpusPiece], title: str) -> str:
     lines = [f"# {title}", "# Written by `pandora-data corpus`; every song is MIDI-only "
              f"({MUSIC21_SCHEME}<corpus path>).", "",
              "# Every song's retarget: one closed-loop pass with the physics lookahead, holds let go",
-             "# only where the IK cannot keep them (about 3x cheaper than the stage's defaults;",
-             "# per-step F1 about as high, onset F1 about 0.03 lower). Delete this table, or",
-             "# override a field with --set retarget.<field>=..., for the full passes.",
+             "# only where the IK cannot keep them, held keys kept down by the tracking-error",
+             "# integral and deeper presses (about 3x cheaper than the stage's defaults). Delete",
+             "# this table, or override a field with --set retarget.<field>=..., for the full passes.",
              "[defaults.options.retarget]"]
     lines += [f"{k} = {str(v).lower() if isinstance(v, bool) else v}"
               for k, v in CORPUS_RETARGET_OPTIONS.items()] + [""]

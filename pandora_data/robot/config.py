@@ -62,6 +62,18 @@ class RetargetConfig:
             before the lookahead: 0.496 (0), 0.540 (0.3), 0.533 (0.5), 0.472 (1.0).
         wrist_kp: the wrist's gain on its tracking error (1). Its servo is weak (kp 8 N m/rad):
             nocturne 0.839 at 0.3, 0.865 at 0.8.
+        joint_ki: gain on the leaky integral (``_INTEGRAL_LEAK`` per step) of the tracking errors
+            of the wrists and of the fingers pressing at the next step (1); 0: off. The servos
+            lag their commands through a hold (on nocturne a knuckle ~0.15 rad, the weak wrist
+            ~0.08 rad short, the fingertip 13-20 mm above its target with the key up), which the
+            proportional term alone leaves. One pass (``correction_passes`` 0, ``held_plan``
+            off), mean of 5 chorales, nocturne, twinkle, t13 and v10, with
+            ``lookahead_hold_down`` (per-step F1 / onset F1 / coverage / wrong onsets per song):
+            0.620 / 0.902 / 0.51 / 11.2 at 0, 0.645 / 0.899 / 0.54 / 14.2 at 0.3; integrating
+            every finger instead, 0.637 / 0.876 / 0.54 / 20.0 (ki 0.2, leak 0.8, no hold-down); the
+            wrists alone 0.628 / 0.892 / 0.53 / 16.0 (the same). With the stage's learning passes
+            and held plan it lowers twinkle 0.935 -> 0.914 (the learnt feed-forward corrects the
+            same errors), so the stage keeps it off; the corpus preset (one pass) turns it on.
         lookahead: before each press, play the next steps on a copy of the physics with a few
             corrections and keep the best.
         lookahead_release: the lookahead also tries letting go of the notes a hand holds when
@@ -84,6 +96,16 @@ class RetargetConfig:
             holds: nocturne's first pass (per-step F1 / onset F1) 0.575 / 0.877 off, 0.648 / 0.807
             at 6 mm with ``jump_m`` 1, so the stage's defaults keep it off; the corpus preset
             (one pass, legato chorales) turns it on (:mod:`pandora_data.music.corpus`).
+        lookahead_hold_down: where a held key bounces (comes up and sounds again under its
+            finger: a wrong onset), the lookahead also tries pressing that finger deeper
+            (``_LOOK_DEEPER_M``) before lifting it off, which would end the note. One pass
+            (``correction_passes`` 0, ``held_plan`` off, ``joint_ki`` 0), mean of the 9 songs
+            above (per-step F1 / onset F1 / wrong onsets per song): off 0.606 / 0.890 / 12.0,
+            on 0.620 / 0.902 / 11.2 (higher per-step F1 on 8 of 9). With the stage's defaults
+            otherwise (kept pass): twinkle 0.935 / 1.000 unchanged, v10 0.653 / 0.955 -> 0.826 /
+            0.940 (the held plan now wins), t13 0.587 / 0.886 -> 0.559 / 0.891, nocturne 0.648 /
+            0.924 -> 0.618 / 0.903: the plan and pass the stage keeps flip, so the stage keeps it
+            off; the corpus preset turns it on.
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -108,11 +130,13 @@ class RetargetConfig:
     forearm_mpc: bool = True
     joint_kp: float = 0.3
     wrist_kp: float = 0.8
+    joint_ki: float = 0.0
     lookahead: bool = True
     lookahead_release: bool = True
     relook_all: bool = True
     patience: int = 2
     hold_tol_mm: float | None = None
+    lookahead_hold_down: bool = False
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""
@@ -138,6 +162,7 @@ class RetargetConfig:
             "gate_mm": self.gate_mm >= 0.0,
             "joint_kp": 0.0 <= self.joint_kp <= 5.0,
             "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,
+            "joint_ki": 0.0 <= self.joint_ki <= 2.0,
             "hold_tol_mm": self.hold_tol_mm is None or self.hold_tol_mm > 0.0,
         }
         bad = [k for k, ok in checks.items() if not ok]

@@ -2,7 +2,8 @@
 RoboPianist's physics at every step of the replay (see :mod:`pandora_data.robot.retargeter`).
 
 :class:`ClosedLoopExpert` is the ``controller`` of :func:`pandora_data.robot.env.replay`: forearm
-MPC from the measured slide state, stiffer joint servos, a press gate, online fixes from the
+MPC from the measured slide state, stiffer joint servos (the last tracking error and a leaky
+integral of it, for the wrists and the pressing fingers), a press gate, online fixes from the
 contacts, and a physics lookahead on a copy of the MuJoCo state
 (:class:`~pandora_data.robot.sim.MjView`) that chooses between corrections before each press.
 :class:`ContactMap` tells which finger and which key each geom belongs to.
@@ -18,6 +19,11 @@ from pandora_data.robot.action import FOREARM_ACTIONS
 from pandora_data.robot.schedule import press_starts, step_before
 
 _GATE_LIFT_M = 0.03
+# Per step, the tracking-error integral keeps this share of its last value: a constant error e
+# adds up to e / (1 - 0.6) = 2.5 e, and an old one is forgotten within ~3 steps (0.15 s). One pass,
+# 9 songs (retarget.joint_ki): 0.8 at ki 0.2 gave per-step F1 / onset F1 0.644 / 0.888 with 16.1
+# wrong onsets per song, 0.6 at 0.3 0.645 / 0.899 / 14.2, 0.5 at 0.4 0.648 / 0.889 / 18.3.
+_INTEGRAL_LEAK = 0.6
 # Rollout length: a press led two steps ahead, its onset and the tolerance after it.
 LOOKAHEAD_STEPS = 5
 _DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
@@ -117,8 +123,15 @@ class ClosedLoopExpert:
         self.want = q_plan @ self.mat.T
         # Per hand actuator, the gain on its last tracking error: the wrist's own (see
         # ``retarget.wrist_kp``), the others' ``joint_kp``.
-        self.kp = np.array([cfg.wrist_kp if "_A_WRJ" in name else cfg.joint_kp
-                            for hand in ik.scene.actuator_names for name in hand])
+        names = [name for hand in ik.scene.actuator_names for name in hand]
+        self.kp = np.array([cfg.wrist_kp if "_A_WRJ" in name else cfg.joint_kp for name in names])
+        self.ki = cfg.joint_ki
+        # Per hand actuator, its finger (0-9; -1: wrist or forearm) and whether it is a wrist's.
+        digits = [(h, _FINGER_OF_LINK.get(name.rsplit("_A_", 1)[-1][:2].lower()))
+                  for h, hand in enumerate(ik.scene.actuator_names) for name in hand]
+        self.actuator_finger = np.array([-1 if d is None else h * _FINGERS_PER_HAND + d
+                                         for h, d in digits])
+        self.actuator_wrist = np.array(["_A_WRJ" in name for name in names])
         # Learnt between passes (:func:`pandora_data.robot.ilc.learn_feedforward`), added
         # to each step's hand-actuator commands.
         self.feedforward = (np.zeros((n, schema.ACTION_DIM - 1)) if feedforward is None
@@ -133,6 +146,7 @@ class ClosedLoopExpert:
         self.gate_m = cfg.gate_mm * 1e-3
         self.state = {
             "joint_corr": np.zeros(schema.ACTION_DIM - 1),
+            "joint_int": np.zeros(schema.ACTION_DIM - 1),
             "lift": np.zeros(schema.NUM_FINGERS), "deep": np.zeros(schema.NUM_FINGERS),
             "shift": np.zeros(schema.NUM_FINGERS), "prev_tips": None,
             # RoboPianist resets the hands to q = 0, at rest.
@@ -156,6 +170,7 @@ class ClosedLoopExpert:
         self.pruned = 0  # candidate rollouts stopped once they could not beat the best
         self.lookahead = cfg.lookahead
         self.release = cfg.lookahead_release
+        self.hold_down = cfg.lookahead_hold_down
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
         self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)
@@ -245,15 +260,25 @@ class ClosedLoopExpert:
         error = self.want[k] - lengths
         if record:
             self.tracking_error[k] = error
-        if self.kp.any():
+        n = len(self.goal)
+        nxt = min(k + 1, n - 1)
+        if self.kp.any() or self.ki:
             # Stiffer finger and wrist servos: the next command adds the tracking error of this
             # step (fingers brushing keys and each other, the weak abduction servos, the keys
             # pushing the wrist back up while the thumb presses).
             corr = self.kp * error
+            if self.ki:
+                # An error that persists (a held key pushing its finger up, the wrist sagging)
+                # is integrated away, where it matters: the wrists and the fingers pressing at
+                # the next step. Any other finger's integral restarts from zero, so none winds
+                # up while hovering or carries a press's error into the next one.
+                on = self.actuator_wrist | np.where(self.actuator_finger >= 0,
+                                                    self.led[nxt][self.actuator_finger] >= 0,
+                                                    False)
+                st["joint_int"] = np.where(on, _INTEGRAL_LEAK * st["joint_int"] + error, 0.0)
+                corr = corr + self.ki * st["joint_int"]
             corr[FOREARM_ACTIONS] = 0.0
             st["joint_corr"] = corr
-        n = len(self.goal)
-        nxt = min(k + 1, n - 1)
         allowed = self.goal[k] | self.goal[nxt]
         touches = self.cmap.touches(view)
         lift = np.zeros(schema.NUM_FINGERS)
@@ -307,8 +332,8 @@ class ClosedLoopExpert:
 
         Returns:
             (onsets hit minus wrong onsets, or the bound it stopped at; fingertips after each
-            step k..; the fingers that touched the wrongly sounded keys; whether the window went
-            perfectly).
+            step k..; the fingers that touched the wrongly sounded keys; those of them whose
+            held key bounced; whether the window went perfectly), as :meth:`_score`.
         """
         import copy
 
@@ -316,7 +341,7 @@ class ClosedLoopExpert:
         end = min(k + LOOKAHEAD_STEPS, len(self.goal))
         goals = self._goal_window(k, end)
         if bound is not None and len(goals) <= bound:
-            return len(goals), [], set(), False
+            return len(goals), [], set(), set(), False
         saved = copy.deepcopy(self.state)
         resolves = self.resolves
         steps = self._reuse(k) if base else None
@@ -338,7 +363,7 @@ class ClosedLoopExpert:
                     self.state = saved
                     self.resolves = resolves
                     self.pruned += 1
-                    return reachable, [], set(), False
+                    return reachable, [], set(), set(), False
         if base:
             import mujoco
 
@@ -390,7 +415,12 @@ class ClosedLoopExpert:
                     for t, key in goals)
         return reach - len(self._wrong(played))
 
-    def _score(self, k: int, end: int, steps: list) -> tuple[int, list[np.ndarray], set[int], bool]:
+    def _score(self, k: int, end: int, steps: list
+               ) -> tuple[int, list[np.ndarray], set[int], set[int], bool]:
+        """A rollout's outcome: (onsets hit minus wrong onsets, fingertips after each step, the
+        fingers that touched a wrongly sounded key, those of them whose wrong onset was the key
+        they hold (it bounced: came up and went down again under the finger), whether the
+        window went perfectly)."""
         played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
         touched = {(ps, pk): fs for step in steps for ps, pk, fs in step[0]}
         tips = [step[1] for step in steps]
@@ -400,15 +430,16 @@ class ClosedLoopExpert:
                    for t, key in goals)
         wrong = self._wrong(played)
         culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
+        bouncers = {f for w in wrong for f in touched[w] if self.led[w[0], f] == w[1]}
         tips += [tips[-1]] * (LOOKAHEAD_STEPS - len(tips))
-        return hits - len(wrong), tips, culprits, hits == len(goals) and not wrong
+        return hits - len(wrong), tips, culprits, bouncers, hits == len(goals) and not wrong
 
     def _decide(self, k: int) -> None:
         """Chooses corrections for the fingers that start pressing at steps k + 1 and k + 2."""
         from pandora_data.piano import geometry
 
         g = geometry()
-        base, tips, culprits, perfect = self._rollout(k, base=True)
+        base, tips, culprits, bouncers, perfect = self._rollout(k, base=True)
         if perfect:
             return
         starting = set()
@@ -425,16 +456,7 @@ class ClosedLoopExpert:
             err_y = tips[ahead][fingers, 1] - g.center[self.led[o, fingers], 1]
             todo += self._candidates(k, o, fingers, span, err_y)
             todo += self._release_holds(k, o, fingers)
-        # Fingers that sounded a wrong key and start no press here: lift them (a held key is
-        # let go: its onset has been scored already).
-        lift = np.array(sorted(culprits - starting), dtype=np.int64)
-        if len(lift):
-            span = slice(k, min(k + LOOKAHEAD_STEPS - 1, len(self.led)))
-
-            def lift_off(span=span, lift=lift):
-                self.mod_z[span, lift] += _LOOK_LIFT_M
-
-            todo.append(lift_off)
+        todo += self._silence_wrong(k, culprits - starting, bouncers - starting)
         # Greedy: the best single correction, then the others on top of it while they help.
         best = base
         for _ in range(_LOOKAHEAD_ROUNDS):
@@ -472,6 +494,30 @@ class ClosedLoopExpert:
             self.nogate[span, fingers] = True
 
         return [deeper, aim, earlier, no_wait]
+
+    def _silence_wrong(self, k: int, culprits: set[int], bouncers: set[int]) -> list:
+        """Corrections, from step k, of the fingers that sounded a wrong key (``culprits``)
+        and start no press: lifting them (a held key is let go: its onset has been scored
+        already). Where the wrong onset was a held key bouncing under its own finger
+        (``bouncers``), lifting ends the note: pressing that finger deeper keeps the key down
+        instead, offered first so that it wins a tie (``retarget.lookahead_hold_down``)."""
+        span = slice(k, min(k + LOOKAHEAD_STEPS - 1, len(self.led)))
+        out = []
+        deepen = np.array(sorted(bouncers), dtype=np.int64)
+        if self.hold_down and len(deepen):
+
+            def hold_down():
+                self.mod_z[span, deepen] -= _LOOK_DEEPER_M
+
+            out.append(hold_down)
+        lift = np.array(sorted(culprits), dtype=np.int64)
+        if len(lift):
+
+            def lift_off():
+                self.mod_z[span, lift] += _LOOK_LIFT_M
+
+            out.append(lift_off)
+        return out
 
     def _release_holds(self, k: int, o: int, fingers: np.ndarray) -> list:
         """Letting go, from step k to the end of their holds, of the keys the hands of

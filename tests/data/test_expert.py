@@ -71,7 +71,7 @@ def test_learnt_feedforward_lowers_the_tracking_error_in_physics(tmp_path):
     led = np.full((n, 10), -1)
     guided = np.zeros((n, 10), dtype=bool)
     guided[:, :5] = True  # the right hand "plays" throughout, the left is idle
-    cfg = RetargetConfig(joint_kp=0.0, wrist_kp=0.0, gate_mm=0.0, lookahead=False)
+    cfg = RetargetConfig(joint_kp=0.0, wrist_kp=0.0, joint_ki=0.0, gate_mm=0.0, lookahead=False)
     goal = np.zeros((n, 89), dtype=np.float32)
     cmap = ContactMap(env)
     ff = np.zeros((n, 44))
@@ -170,3 +170,114 @@ def test_reachable_bounds_the_rollout_score_from_what_is_already_played():
     full = played + steps((), (), (), (50,), ())[3:]
     assert expert._score(k, end, full)[0] <= expert._reachable(goals, played, 2)
 
+
+
+def test_a_bounced_hold_is_offered_a_deeper_press_before_the_lift():
+    """A wrong onset of the key a finger holds (it bounced under the finger) makes that finger
+    a bouncer as well as a culprit; the lookahead then offers pressing it deeper, first, and
+    lifting every culprit second; with ``lookahead_hold_down`` off only the lift."""
+    from pandora_data.metrics import ONSET_TOLERANCE_STEPS as tol
+    from pandora_data.robot.expert import (
+        _LOOK_DEEPER_M,
+        _LOOK_LIFT_M,
+        LOOKAHEAD_STEPS,
+        ClosedLoopExpert,
+    )
+    from pandora_data.robot.ik import HandsIK
+
+    ik = HandsIK()
+    n = 20
+    led = np.full((n, 10), -1)
+    led[0:12, 1] = 40  # right index holds key 40 from step 0
+    goal = np.zeros((n, 89), dtype=np.float32)
+    goal[0:12, 40] = 1.0
+    args = (ik, np.zeros((n, 10, 3)), led, goal, np.zeros((n, ik.scene.model.nq)), None)
+    k = 4
+    bounce = k + tol + 1  # key 40 sounds again long after its goal onset: a wrong onset
+
+    def steps(*played):
+        return [(fs, np.zeros((10, 3)), None) for fs in played]
+
+    expert = ClosedLoopExpert(*args, RetargetConfig(lookahead_hold_down=True), np.zeros((n, 45)))
+    window = steps([], [(bounce, 40, {1, 2})], [(bounce + 1, 70, {3})], [], [])
+    score, _, culprits, bouncers, perfect = expert._score(k, k + LOOKAHEAD_STEPS, window)
+    assert (score, culprits, bouncers, perfect) == (-2, {1, 2, 3}, {1}, False)
+
+    hold_down, lift_off = expert._silence_wrong(k, culprits, bouncers)
+    span = slice(k, k + LOOKAHEAD_STEPS - 1)
+    hold_down()
+    want = np.zeros((n, 10))
+    want[span, 1] = -_LOOK_DEEPER_M
+    np.testing.assert_allclose(expert.mod_z, want)
+    expert.mod_z[:] = 0.0
+    lift_off()
+    want = np.zeros((n, 10))
+    want[span, 1:4] = _LOOK_LIFT_M
+    np.testing.assert_allclose(expert.mod_z, want)
+
+    off = ClosedLoopExpert(*args, RetargetConfig(lookahead_hold_down=False), np.zeros((n, 45)))
+    assert [fn.__name__ for fn in off._silence_wrong(k, culprits, bouncers)] == ["lift_off"]
+    assert off._silence_wrong(k, set(), set()) == []
+
+
+class _FixedView:
+    """A physics view whose actuators sit at fixed lengths, with no key down."""
+
+    def __init__(self, lengths):
+        self._lengths = lengths
+
+    def lengths(self):
+        return self._lengths
+
+    def activation(self):
+        return np.zeros(88, dtype=bool)
+
+    def tips(self):
+        return np.zeros((10, 3))
+
+
+class _NoContacts:
+    def touches(self, view):
+        return []
+
+
+def test_the_tracking_error_integral_runs_on_wrists_and_pressing_fingers_only():
+    """With ``joint_ki`` the next command adds ki times the leaky sum of the errors of the
+    wrists and of the fingers pressing at the next step; a finger that stops pressing starts
+    from zero again, and the forearms (their own MPC) get nothing."""
+    from pandora_data.robot.expert import _INTEGRAL_LEAK, ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    ik = HandsIK()
+    n = 6
+    led = np.full((n, 10), -1)
+    led[1:3, 1] = 40  # right index presses at steps 1 and 2
+    args = (ik, np.zeros((n, 10, 3)), led, np.zeros((n, 89), dtype=np.float32),
+            np.zeros((n, ik.scene.model.nq)), _NoContacts())
+    ki, e = 0.2, 0.01
+    cfg = RetargetConfig(joint_kp=0.0, wrist_kp=0.0, joint_ki=ki)
+    expert = ClosedLoopExpert(*args, cfg, np.zeros((n, 45)))
+    view = _FixedView(expert.want[0] - e)  # every actuator e short of its plan
+    names = [name for hand in ik.scene.actuator_names for name in hand]
+    wrist = np.array(["_A_WRJ" in name for name in names])
+    index = np.array([name.startswith("rh_") and "_A_FF" in name.split("/")[-1]
+                      for name in names])
+    assert wrist.sum() == 4 and index.sum() == 3
+
+    def expect(wrist_sum, index_sum):
+        want = np.zeros(len(names))
+        want[wrist] = ki * wrist_sum
+        want[index] = ki * index_sum
+        np.testing.assert_allclose(expert.state["joint_corr"], want, atol=1e-12)
+
+    expert._observe(0, view, record=False)  # the index presses at step 1: integrated
+    expect(e, e)
+    expert._observe(1, view, record=False)
+    expect((1 + _INTEGRAL_LEAK) * e, (1 + _INTEGRAL_LEAK) * e)
+    expert._observe(2, view, record=False)  # no press at step 3: the index restarts
+    expect((1 + _INTEGRAL_LEAK + _INTEGRAL_LEAK ** 2) * e, 0.0)
+
+    off = ClosedLoopExpert(*args, RetargetConfig(joint_kp=0.0, wrist_kp=0.0, joint_ki=0.0),
+                           np.zeros((n, 45)))
+    off._observe(0, view, record=False)
+    assert not off.state["joint_corr"].any()
