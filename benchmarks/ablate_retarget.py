@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -39,18 +38,16 @@ _FIGURES = ("f1", "onset_f1", "coverage", "wrong", "cpu_s_per_music_s", "nominal
 
 def _one(job: tuple[str, str, str, dict]) -> tuple[str, str, dict]:
     """Runs the retarget stage of one song of ``workdir`` in ``scratch`` with ``options``."""
-    from pandora_data.manifest import Song
+    from bench_retarget import copy_aligned
+
     from pandora_data.runner import StageContext
     from pandora_data.schema import CONTROL_TIMESTEP_S
     from pandora_data.stages import retarget
     from pandora_data.workdir import SongDir
 
     workdir, scratch, name, options = job
-    src, dst = SongDir.of(workdir, name), SongDir.of(scratch, name)
-    dst.root.mkdir(parents=True, exist_ok=True)
-    for path in (src.trajectory, src.aligned_midi):
-        shutil.copy2(path, dst.root / path.name)
-    ctx = StageContext(song=Song(id=name, midi=str(dst.aligned_midi)), wd=dst, options=options,
+    (song,) = copy_aligned(Path(workdir), [name], Path(scratch))
+    ctx = StageContext(song=song, wd=SongDir.of(scratch, name), options=options,
                        log=lambda m: None)
     c0 = time.process_time()
     rep = retarget.run(ctx)

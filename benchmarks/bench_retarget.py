@@ -65,7 +65,7 @@ def _ik_rates(targets: np.ndarray, clear: np.ndarray, frames: int = 200) -> tupl
     return rates[0], rates[1]
 
 
-def _copy_aligned(workdir: Path, ids: list[str], tmp: Path) -> list[Song]:
+def copy_aligned(workdir: Path, ids: list[str], tmp: Path) -> list[Song]:
     """Copies the align outputs of songs ``ids`` of ``workdir`` into ``tmp``."""
     import shutil
 
@@ -91,7 +91,7 @@ def main() -> None:
             songs = [Song(id=name, midi=f"robopianist:rousseau/{name}.mid") for name in _SONGS]
             run_songs(songs, tmp, ["fetch", "align"], show_progress=False)
         else:
-            songs = _copy_aligned(args.workdir, args.song or [], Path(tmp))
+            songs = copy_aligned(args.workdir, args.song or [], Path(tmp))
         for song in songs:
             name = song.id
             wd = SongDir.of(tmp, name)

@@ -123,15 +123,15 @@ class ClosedLoopExpert:
         self.want = q_plan @ self.mat.T
         # Per hand actuator, the gain on its last tracking error: the wrist's own (see
         # ``retarget.wrist_kp``), the others' ``joint_kp``.
-        names = [name for hand in ik.scene.actuator_names for name in hand]
-        self.kp = np.array([cfg.wrist_kp if "_A_WRJ" in name else cfg.joint_kp for name in names])
-        self.ki = cfg.joint_ki
-        # Per hand actuator, its finger (0-9; -1: wrist or forearm) and whether it is a wrist's.
+        # Per hand actuator, whether it is a wrist's and its finger (0-9; -1: wrist or forearm).
+        named = [(h, name) for h, hand in enumerate(ik.scene.actuator_names) for name in hand]
+        self.actuator_wrist = np.array(["_A_WRJ" in name for _, name in named])
         digits = [(h, _FINGER_OF_LINK.get(name.rsplit("_A_", 1)[-1][:2].lower()))
-                  for h, hand in enumerate(ik.scene.actuator_names) for name in hand]
+                  for h, name in named]
         self.actuator_finger = np.array([-1 if d is None else h * _FINGERS_PER_HAND + d
                                          for h, d in digits])
-        self.actuator_wrist = np.array(["_A_WRJ" in name for name in names])
+        self.kp = np.where(self.actuator_wrist, cfg.wrist_kp, cfg.joint_kp)
+        self.ki = cfg.joint_ki
         # Learnt between passes (:func:`pandora_data.robot.ilc.learn_feedforward`), added
         # to each step's hand-actuator commands.
         self.feedforward = (np.zeros((n, schema.ACTION_DIM - 1)) if feedforward is None
@@ -315,7 +315,8 @@ class ClosedLoopExpert:
         st["lift"], st["shift"], st["deep"] = lift, shift, deep
 
     def _rollout(self, k: int, base: bool = False,
-                 bound: int | None = None) -> tuple[int, list[np.ndarray], set[int], bool]:
+                 bound: int | None = None
+                 ) -> tuple[int, list[np.ndarray], set[int], set[int], bool]:
         """Plays steps k.. on the physics copy.
 
         With ``base`` (the uncorrected rollout of each step), the window is kept, and the next
