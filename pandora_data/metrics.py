@@ -88,6 +88,31 @@ def onset_f1(key_states: np.ndarray, goals: np.ndarray,
             "tp": int(tp), "fp": fp, "fn": fn, "n_goal": int(n_goal)}
 
 
+def onset_f1_bound(key_states: np.ndarray, goals: np.ndarray, n_goal: int,
+                   tolerance_steps: int = ONSET_TOLERANCE_STEPS) -> float:
+    """The highest note-onset F1 an episode can still reach after its first steps.
+
+    :func:`onset_errors`' matching is greedy in time order, so a goal onset whose tolerance has
+    passed is missed, and a key-down whose reach has passed is wrong, whatever the later steps
+    play. Counting only those, with every goal onset still ahead hit, bounds the final F1.
+
+    Args:
+        key_states: (k, 88) key activations of the steps played so far.
+        goals: (k, 88) or (k, 89) the goal of those steps.
+        n_goal: goal onsets of the whole episode.
+        tolerance_steps: as in :func:`onset_f1`.
+
+    Returns:
+        an upper bound of the whole episode's onset F1 (1.0 while nothing is settled).
+    """
+    done = len(key_states)
+    missed, wrong, _ = onset_errors(key_states, goals, tolerance_steps)
+    fn = int((missed[:, 0] + tolerance_steps < done).sum())
+    fp = int((wrong[:, 0] + tolerance_steps < done).sum())
+    tp = n_goal - fn
+    return 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) else 1.0
+
+
 def onset_errors(key_states: np.ndarray, goals: np.ndarray,
                  tolerance_steps: int = ONSET_TOLERANCE_STEPS
                  ) -> tuple[np.ndarray, np.ndarray, int]:

@@ -16,10 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from pandora_data.errors import StageError
-from pandora_data.metrics import coverage, onset_f1, robopianist_prf
+from pandora_data.metrics import (
+    coverage,
+    onset_errors,
+    onset_f1,
+    onset_f1_bound,
+    robopianist_prf,
+)
 from pandora_data.schema import CONTROL_TIMESTEP_S as _CONTROL_TIMESTEP_S
 from pandora_data.schema import GOAL_DIM
 from pandora_data.schema import N_STEPS_LOOKAHEAD as _N_STEPS_LOOKAHEAD
+
+_STOP_CHECK_STEPS = 10  # a replay with stop_below checks its onset F1 bound this often (steps)
 
 
 def make_env(
@@ -79,6 +87,7 @@ class ReplayResult:
         metrics: precision, recall, f1 (RoboPianist's), onset_f1 (+ onset counts).
         steps_per_s: simulated control steps per wall-clock second.
         actions: (T, 45) the actions actually applied (after clipping / the controller).
+        stopped_at: the steps played where ``stop_below`` cut the replay short, else None.
     """
 
     key_states: np.ndarray
@@ -92,6 +101,7 @@ class ReplayResult:
     metrics: dict = field(default_factory=dict)
     steps_per_s: float = 0.0
     actions: np.ndarray | None = None
+    stopped_at: int | None = None
 
 
 def _joints(env, physics) -> np.ndarray:
@@ -101,7 +111,8 @@ def _joints(env, physics) -> np.ndarray:
 
 
 def replay(actions: np.ndarray, midi_path: Path | str, env=None,
-           control_timestep: float = _CONTROL_TIMESTEP_S, controller=None) -> ReplayResult:
+           control_timestep: float = _CONTROL_TIMESTEP_S, controller=None,
+           stop_below: float | None = None) -> ReplayResult:
     """Plays ``actions`` in RoboPianist's physics and records the outcome.
 
     Args:
@@ -113,6 +124,9 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
         controller: optional closed-loop corrector with ``act(k, action, env) -> action``
             (called before step k with the planned action; returns the one to apply) and
             ``observe(k, env)`` (called after step k). None replays ``actions`` open loop.
+        stop_below: stop as soon as the episode's note-onset F1 can no longer reach this
+            (:func:`~pandora_data.metrics.onset_f1_bound`, checked every ``_STOP_CHECK_STEPS``):
+            the result then holds the steps played, with ``stopped_at`` set.
     """
     env = env or make_env(midi_path, control_timestep=control_timestep)
     task = env.task
@@ -128,6 +142,12 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
     physics = env.physics
     sites_r, sites_l = task.right_hand.fingertip_sites, task.left_hand.fingertip_sites
     keys, sus, goal, window, joints, before, piano_b, tips, applied = ([] for _ in range(9))
+    n_goal = stopped_at = None
+    if stop_below is not None:
+        full = np.zeros((n, GOAL_DIM), dtype=np.float32)
+        for t, notes in enumerate(task._notes):
+            full[t, [note.key for note in notes]] = 1.0
+        n_goal = onset_errors(full, full)[2]
     t0 = time.perf_counter()
     for k, a in enumerate(actions):
         if controller is not None:
@@ -148,6 +168,10 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
             controller.observe(k, env)
         if ts.last():
             break
+        if n_goal is not None and (k + 1) % _STOP_CHECK_STEPS == 0:
+            if onset_f1_bound(np.array(keys), np.array(goal), n_goal) < stop_below:
+                stopped_at = k + 1
+                break
     dt = time.perf_counter() - t0
     res = ReplayResult(
         key_states=np.array(keys, dtype=bool),
@@ -160,6 +184,7 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
         fingertips=np.array(tips, dtype=np.float32),
         steps_per_s=len(keys) / dt if dt > 0 else 0.0,
         actions=np.array(applied, dtype=np.float32),
+        stopped_at=stopped_at,
     )
     res.metrics = episode_metrics(res.key_states, res.goal)
     return res

@@ -113,8 +113,13 @@ class ClosedLoopExpert:
         self.ik, self.targets, self.led, self.clear = ik, targets, led, clear
         self.goal = goal[:, :schema.NUM_KEYS] > 0.5
         self.q_plan = q_plan
-        self.plan = np.asarray(plan_actions, dtype=np.float64)
         self.mat, self.lo, self.hi = _action_map(ik.scene)
+        # The replay clips the planned action to the action bounds before handing it over
+        # (:func:`~pandora_data.robot.env.replay`): so do the rollouts, or they would start from
+        # a different command wherever the plan saturates and drift from the episode.
+        self.plan = np.array(plan_actions, dtype=np.float64)
+        self.plan[:, :schema.ACTION_DIM - 1] = np.clip(self.plan[:, :schema.ACTION_DIM - 1],
+                                                       self.lo, self.hi)
         self.cmap = cmap
         # Answers that depend on the plan only (online IK re-solves, forearm MPC laws), shared
         # by the rollouts and by every pass over the same plan.
@@ -167,6 +172,8 @@ class ClosedLoopExpert:
         self._shadow = None
         self._version = 0
         self.reused = 0
+        self.tried = 0  # candidate rollouts
+        self.rollout_steps = [0, 0]  # physics steps of the base and of the candidate rollouts
         self.pruned = 0  # candidate rollouts stopped once they could not beat the best
         self.lookahead = cfg.lookahead
         self.release = cfg.lookahead_release
@@ -351,6 +358,7 @@ class ClosedLoopExpert:
             steps = []
         for s in range(k + len(steps), end):
             before = sim.activation()
+            self.rollout_steps[int(not base)] += 1
             sim.step(self._act(s, self.plan[s]))
             self._observe(s, sim, record=False)
             new = np.nonzero(sim.activation() & ~before)[0]
@@ -465,6 +473,7 @@ class ClosedLoopExpert:
             for fn in todo:
                 saved = (self.mod_z.copy(), self.mod_y.copy(), self.nogate.copy())
                 fn()
+                self.tried += 1
                 score = self._rollout(k, bound=best)[0]
                 self.mod_z, self.mod_y, self.nogate = saved
                 if score > best:

@@ -371,7 +371,11 @@ class HandsIK:
         self._ty_qpos = np.array([self.scene.joint_qpos(n[-1]) for n in self.scene.joint_names])
         self.separation = _Gap(self.scene, self.options.min_hand_gap_m)
         self._hands = [self._hand_layout(h) for h in range(2)]
-        self._jac = np.zeros((3, m.nv))
+        # Jacobian buffers of one hand's step: its fingertips, and its constrained points (per
+        # finger its tip and phalanx joints, then the split plane's thumb tip and side bodies).
+        self._site_jac = np.zeros((FINGERS_PER_HAND, 3, m.nv))
+        self._point_jac = np.zeros((FINGERS_PER_HAND * (1 + len(_CLEAR_BODIES)) + 1
+                                    + len(_SIDE_BODIES), 3, m.nv))
         self._split: float | None = None
         self._sense = {}
         self._ctype = ctypes.c_int
@@ -414,9 +418,20 @@ class HandsIK:
             clear_bodies.append(ids)
         side_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{hand_model}{prefix}{b}")
                        for b in _SIDE_BODIES]
+        # The selection matrix as indices: each qpos row carries one variable, and a
+        # variable's Jacobian column is one joint's or the sum of a coupled pair's.
+        rows_of = [np.nonzero(sel[:, c])[0] for c in range(len(var_names))]
+        if max(len(r) for r in rows_of) > 2:
+            raise RuntimeError("a reduced IK variable couples more than two joints")
+        pair_var = np.array([c for c, r in enumerate(rows_of) if len(r) == 2], dtype=np.int64)
+        w2 = cost ** 2
         return {"qadr": qadr, "sel": sel, "side_bodies": side_bodies,
+                "var_of_row": np.argmax(sel, axis=1), "q_first": qadr[[r[0] for r in rows_of]],
+                "pair_var": pair_var,
+                "q_second": np.array([qadr[rows_of[c][1]] for c in pair_var], dtype=np.int64),
+                "h0": np.diag(w2), "diag": np.diag_indices(len(var_names)),
                 "side_sign": 1.0 if h == 0 else -1.0,
-                "zq": zq, "w2": cost ** 2, "nz": len(var_names), "clear_bodies": clear_bodies,
+                "zq": zq, "w2": w2, "nz": len(var_names), "clear_bodies": clear_bodies,
                 "fingers": np.arange(h * FINGERS_PER_HAND, (h + 1) * FINGERS_PER_HAND)}
 
     def _fk(self, q: np.ndarray) -> None:
@@ -474,59 +489,76 @@ class HandsIK:
             return float(inner[1] + 2 * _SIDE_MARGIN_M)
         return float(np.mean(inner))
 
-    def _floor(self, x: float) -> float:
-        inside = _BLACK_KEY_X_BAND[0] <= x <= _BLACK_KEY_X_BAND[1]
-        return self._black_top if inside else self._white_top
-
     def _hand_qp(self, hand: dict, err: np.ndarray, w: np.ndarray, active: np.ndarray,
                  clear: np.ndarray | None, q_post: np.ndarray, lo: np.ndarray,
                  hi: np.ndarray, scale: float = 1.0) -> np.ndarray | None:
-        """One Gauss-Newton step of one hand; returns dq for its qpos block, or None."""
+        """One Gauss-Newton step of one hand; returns dq for its qpos block, or None.
+
+        Its per-point Python work is most of the IK's time (each point a few small numpy
+        calls), so a step's Jacobians are mapped to the hand's reduced variables in one go
+        (:meth:`_reduce`).
+        """
         import daqp
 
         m, d = self.model, self.data
-        qadr, sel, zq = hand["qadr"], hand["sel"], hand["zq"]
-        nz = hand["nz"]
-        h_mat = np.diag(hand["w2"])
+        zq, nz = hand["zq"], hand["nz"]
+        h_mat = hand["h0"].copy()
         grad = hand["w2"] * (self.q[zq] - q_post[zq])
-        rows, rhs = [], []
-        for local, f in enumerate(hand["fingers"]):
-            if active[f]:
-                mujoco.mj_jacSite(m, d, self._jac, None, int(self.site_ids[f]))
-                jz = self._jac[:, qadr] @ sel
+        fingers = hand["fingers"]
+        on = fingers[active[fingers]]
+        if len(on):
+            jac = self._site_jac[:len(on)]
+            for i, f in enumerate(on):
+                mujoco.mj_jacSite(m, d, jac[i], None, int(self.site_ids[f]))
+            jz_all = self._reduce(hand, jac)
+            for i, f in enumerate(on):
+                jz = jz_all[i]
                 wf = w[f] * w[f]
                 h_mat += wf * (jz.T @ jz)
                 grad -= wf * (jz.T @ err[f])
-            if clear is not None and clear[f]:
-                # z(point) + Jz dz >= floor  <=>  -Jz dz <= z - floor
-                mujoco.mj_jacSite(m, d, self._jac, None, int(self.site_ids[f]))
-                tip = d.site_xpos[self.site_ids[f]]
-                rows.append(-(self._jac[2, qadr] @ sel))
-                rhs.append(tip[2] - self._floor(tip[0]) - _CLEAR_TIP_M)
-                for b in hand["clear_bodies"][local]:
-                    mujoco.mj_jacBody(m, d, self._jac, None, b)
-                    p = d.xpos[b]
-                    rows.append(-(self._jac[2, qadr] @ sel))
-                    rhs.append(p[2] - self._floor(p[0]) - _CLEAR_JOINT_M)
+        # The inequality rows, in a fixed order: per clear finger its tip and its phalanx
+        # joints, then the split plane's thumb tip and side bodies.
+        points: list[tuple[bool, int]] = []  # (is a site, its id)
+        if clear is not None:
+            for local in np.nonzero(clear[fingers])[0]:
+                points.append((True, int(self.site_ids[fingers[local]])))
+                points += [(False, b) for b in hand["clear_bodies"][local]]
+        n_clear = len(points)
         if self._split is not None:
-            # sign * (y + Jy dz - c) >= margin  <=>  -sign Jy dz <= sign (y - c) - margin
-            sign = hand["side_sign"]
-            tip = int(self.site_ids[hand["fingers"][0]])
-            mujoco.mj_jacSite(m, d, self._jac, None, tip)
-            rows.append(-sign * (self._jac[1, qadr] @ sel))
-            rhs.append(sign * (d.site_xpos[tip][1] - self._split) - _SIDE_MARGIN_M)
-            for b in hand["side_bodies"]:
-                mujoco.mj_jacBody(m, d, self._jac, None, b)
-                rows.append(-sign * (self._jac[1, qadr] @ sel))
-                rhs.append(sign * (d.xpos[b][1] - self._split) - _SIDE_MARGIN_M)
-        h_mat[np.diag_indices(nz)] += _QP_DAMPING
+            points.append((True, int(self.site_ids[fingers[0]])))
+            points += [(False, b) for b in hand["side_bodies"]]
+        n_ineq = len(points)
+        a_mat, rhs = np.empty((n_ineq, nz)), np.empty(n_ineq)
+        if n_ineq:
+            jac = self._point_jac[:n_ineq]
+            pos = np.empty((n_ineq, 3))
+            for i, (is_site, ident) in enumerate(points):
+                if is_site:
+                    mujoco.mj_jacSite(m, d, jac[i], None, ident)
+                    pos[i] = d.site_xpos[ident]
+                else:
+                    mujoco.mj_jacBody(m, d, jac[i], None, ident)
+                    pos[i] = d.xpos[ident]
+            if n_clear:
+                # z(point) + Jz dz >= floor  <=>  -Jz dz <= z - floor
+                p = pos[:n_clear]
+                black = (p[:, 0] >= _BLACK_KEY_X_BAND[0]) & (p[:, 0] <= _BLACK_KEY_X_BAND[1])
+                margin = np.where([is_site for is_site, _ in points[:n_clear]],
+                                  _CLEAR_TIP_M, _CLEAR_JOINT_M)
+                a_mat[:n_clear] = -self._reduce_rows(hand, jac[:n_clear, 2])
+                rhs[:n_clear] = (p[:, 2] - np.where(black, self._black_top, self._white_top)
+                                 - margin)
+            if n_ineq > n_clear:
+                # sign * (y + Jy dz - c) >= margin  <=>  -sign Jy dz <= sign (y - c) - margin
+                sign = hand["side_sign"]
+                a_mat[n_clear:] = -sign * self._reduce_rows(hand, jac[n_clear:, 1])
+                rhs[n_clear:] = sign * (pos[n_clear:, 1] - self._split) - _SIDE_MARGIN_M
+        h_mat[hand["diag"]] += _QP_DAMPING
         z = self.q[zq]
         step = np.minimum(hi[zq] - z, scale * self.trust[zq])
         back = np.maximum(lo[zq] - z, -scale * self.trust[zq])
         back = np.minimum(back, step)
-        n_ineq = len(rows)
-        a_mat = np.array(rows) if n_ineq else np.zeros((0, nz))
-        upper = np.concatenate([step, np.asarray(rhs, dtype=np.float64)])
+        upper = np.concatenate([step, rhs])
         lower = np.concatenate([back, np.full(n_ineq, -_INF)])
         sense = self._sense.get(nz + n_ineq)
         if sense is None:
@@ -542,7 +574,31 @@ class HandsIK:
                                         self._sense.setdefault(nz, np.zeros(nz, self._ctype)))
         if flag < 0:
             return None
-        return sel @ dz
+        return dz[hand["var_of_row"]]
+
+    @staticmethod
+    def _reduce_rows(hand: dict, rows: np.ndarray) -> np.ndarray:
+        """(n, nz) single Jacobian rows (one coordinate of n points) in reduced variables."""
+        out = np.take(rows, hand["q_first"], axis=1)
+        pairs = hand["pair_var"]
+        if len(pairs):
+            out[:, pairs] += np.take(rows, hand["q_second"], axis=1)
+        return out
+
+    @staticmethod
+    def _reduce(hand: dict, jac: np.ndarray) -> np.ndarray:
+        """(n, 3, nz) Jacobians in the hand's reduced variables, from (n, 3, nv) full ones.
+
+        A variable is one joint or a coupled pair (its column the sum of the two): the same
+        numbers as the product with the hand's selection matrix, with fewer operations.
+        """
+        # (Indexing the last axis leaves the result strided, and BLAS rounds a strided
+        # product differently.)
+        out = np.ascontiguousarray(jac[:, :, hand["q_first"]])
+        pairs = hand["pair_var"]
+        if len(pairs):
+            out[:, :, pairs] += jac[:, :, hand["q_second"]]
+        return out
 
     def solve(self, targets: np.ndarray, weights: np.ndarray | None = None,
               clear: np.ndarray | None = None, fixed: np.ndarray | None = None

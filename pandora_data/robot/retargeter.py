@@ -108,12 +108,13 @@ class Retargeter:
         act = np.concatenate([start, qpos_to_action(qpos, sustain)])
         return lead_compensate(act, schema.CONTROL_TIMESTEP_S)[1:]
 
-    def replay(self, actions: np.ndarray, controller=None):
+    def replay(self, actions: np.ndarray, controller=None, stop_below: float | None = None):
         """:func:`pandora_data.robot.env.replay` on this song's env, timed."""
         from pandora_data.robot.env import replay
 
         t0 = time.perf_counter()
-        rep = replay(actions, self.midi, env=self.env, controller=controller)
+        rep = replay(actions, self.midi, env=self.env, controller=controller,
+                     stop_below=stop_below)
         self.timings.replay_s += time.perf_counter() - t0
         return rep
 
@@ -316,6 +317,11 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     corrections of the pass before and decides again only where that pass missed an onset or
     sounded a wrong one). The passes stop early once ``retarget.patience`` passes in a row did
     not beat the best.
+
+    A pass that no later pass learns from (a later plan's first pass, the last learning pass, the
+    one that will exhaust the patience) stops as soon as its onset F1 can no longer come within
+    ``_ONSET_TIE`` of the best so far (:func:`~pandora_data.metrics.onset_f1_bound`): it could
+    not be kept, so stopping it changes no result.
     """
     from pandora_data.robot.expert import ContactMap
     from pandora_data.robot.ilc import learn_feedforward
@@ -327,7 +333,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     top = 0.0
     start = None
     for plan in plans:
-        rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log)
+        stop = None if best is None else top - _ONSET_TIE
+        rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log, stop)
+        if rep.stopped_at is not None:
+            continue
         top = max(top, rep.metrics["onset_f1"])
         if best is None or better_pass(rep.metrics, best.replay.metrics, top):
             best = Corrected(rep.actions, rep, len(history) - 1, plan=plan)
@@ -339,9 +348,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     memo = expert.memo  # the plan's online IK answers and MPC laws, for every pass
     feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
     stale = 0
-    for _ in range(cfg.correction_passes):
+    for i in range(cfg.correction_passes):
         if _perfect(rep.metrics) or stale >= cfg.patience:
             break
+        last = i == cfg.correction_passes - 1 or stale == cfg.patience - 1
         feedforward = learn_feedforward(feedforward, expert.tracking_error, plan.led, plan.guided,
                                         cfg.ilc_gain)
         decide_at = corrections = None
@@ -349,9 +359,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
             decide_at, keep = _trouble(rep.key_states, goal)
             corrections = tuple(np.where(keep[:, None], c, 0 * c) for c in expert.corrections)
         rep, expert = _one_pass(rt, plan, goal, cmap, memo, feedforward, corrections, decide_at,
-                                history, log)
-        top = max(top, rep.metrics["onset_f1"])
-        if better_pass(rep.metrics, best.replay.metrics, top):
+                                history, log, top - _ONSET_TIE if last else None)
+        if rep.stopped_at is None:
+            top = max(top, rep.metrics["onset_f1"])
+        if rep.stopped_at is None and better_pass(rep.metrics, best.replay.metrics, top):
             best = Corrected(rep.actions, rep, len(history) - 1, plan=plan)
             stale = 0
         else:
@@ -366,8 +377,11 @@ def _perfect(m: dict) -> bool:
 
 def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: dict,
               feedforward, corrections, decide_at, history: list[dict],
-              log: Callable[[str], None]):
+              log: Callable[[str], None], stop_below: float | None = None):
     """One closed-loop replay of ``plan``; appends its figures to ``history``.
+
+    With ``stop_below``, the replay stops once its onset F1 cannot reach that; its figures are
+    then those of the steps played, with ``stopped_at``.
 
     Returns:
         (its :class:`~pandora_data.robot.env.ReplayResult`, its
@@ -379,13 +393,22 @@ def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: di
                               plan.actions, plan.clear, plan.arm, feedforward=feedforward,
                               memo=memo, corrections=corrections, decide_at=decide_at)
     t0 = time.perf_counter()
-    rep = rt.replay(plan.actions, controller=expert)
+    rep = rt.replay(plan.actions, controller=expert, stop_below=stop_below)
     rt.timings.online_s += time.perf_counter() - t0
     m = rep.metrics
+    if rep.stopped_at is not None:
+        history.append({"plan": plan.name, "stopped_at": rep.stopped_at,
+                        "seconds": round(time.perf_counter() - t0, 2)})
+        log(f"retarget pass {len(history) - 1} ({plan.name} plan): stopped at step "
+            f"{rep.stopped_at} of {len(plan.led)}, its onset F1 could no longer reach "
+            f"{stop_below:.3f}")
+        return rep, expert
     history.append({**prf(m), "plan": plan.name, "missed": int(m["onsets_missed"]),
                     "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
                     "gated": expert.gated, "lookahead_corrections": expert.chosen,
-                    "rollouts_reused": expert.reused, "rollouts_pruned": expert.pruned,
+                    "rollouts_reused": expert.reused, "candidate_rollouts": expert.tried,
+                    "rollout_steps": list(expert.rollout_steps),
+                    "rollouts_pruned": expert.pruned,
                     "seconds": round(time.perf_counter() - t0, 2)})
     log(f"retarget pass {len(history) - 1} ({plan.name} plan): onset F1 {m['onset_f1']:.3f}, "
         f"F1 {m['f1']:.3f}, coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, "

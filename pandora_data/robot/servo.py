@@ -29,7 +29,10 @@ import numpy as np
 _HORIZON_S = 2.0  # impulse response kept this long: a critically damped servo of 0.1 s is ~1e-8 by then
 _REG = 1e-4  # weight of (u - x*)^2: keeps free-time commands from wandering
 _SMOOTH = 1e-4  # weight of (u_t - u_{t-1})^2
-_ACTIVE_SET_ITERS = 30
+# Each iteration is one banded solve (~4 ms for a minute of music). A chorale whose forearm_ty
+# sits on its bounds for half the song (bwv269: 508 of 1161 steps) settles in ~70 iterations;
+# at 30 it fell back to lsq_linear, 4.5 s a slide against 0.4 s.
+_ACTIVE_SET_ITERS = 200
 _BOUND_TOL = 1e-9  # m
 _SERVO_FREE_W = 0.01  # forearm position weight while the hand is free (1 while it plays)
 _SERVO_VEL_W = 1.0  # weight of (dt * forearm velocity)^2 while the hand presses
@@ -151,7 +154,11 @@ def _box_lsq(a, b: np.ndarray, lo: float, hi: float) -> np.ndarray | None:
     """``min |a u - b|^2, lo <= u <= hi`` by an active set on the banded normal equations.
 
     The bounds bind on few steps (leaps that need the whole ctrlrange), so a handful of sparse
-    solves settle it, ~20x faster than ``lsq_linear``. Returns None if it did not settle.
+    solves settle it, ~20x faster than ``lsq_linear``: every step that leaves its bounds is
+    bound and every bound one whose gradient points back inside is freed, all at once. That
+    can cycle (a set of bounds met again); from then on a pass only binds the steps that leave
+    their bounds, or, where none does, frees the one bound step that lowers the cost most.
+    Returns None if it did not settle.
     """
     from scipy.sparse.linalg import spsolve
 
@@ -160,6 +167,8 @@ def _box_lsq(a, b: np.ndarray, lo: float, hi: float) -> np.ndarray | None:
     n = len(r)
     at_lo = np.zeros(n, dtype=bool)
     at_hi = np.zeros(n, dtype=bool)
+    seen: set[bytes] = set()
+    one_at_a_time = False
     for _ in range(_ACTIVE_SET_ITERS):
         u = np.where(at_lo, lo, np.where(at_hi, hi, 0.0))
         free = ~(at_lo | at_hi)
@@ -173,6 +182,16 @@ def _box_lsq(a, b: np.ndarray, lo: float, hi: float) -> np.ndarray | None:
         release = (at_lo & (grad < 0)) | (at_hi & (grad > 0))
         if not (over_lo.any() or over_hi.any() or release.any()):
             return u
+        state = at_lo.tobytes() + at_hi.tobytes()
+        one_at_a_time |= state in seen
+        seen.add(state)
+        if one_at_a_time:
+            if over_lo.any() or over_hi.any():
+                release[:] = False
+            else:
+                worst = int(np.argmax(np.where(release, np.abs(grad), -1.0)))
+                release[:] = False
+                release[worst] = True
         at_lo = (at_lo | over_lo) & ~release
         at_hi = (at_hi | over_hi) & ~release
     return None

@@ -281,3 +281,34 @@ def test_the_tracking_error_integral_runs_on_wrists_and_pressing_fingers_only():
                            np.zeros((n, 45)))
     off._observe(0, view, record=False)
     assert not off.state["joint_corr"].any()
+
+
+def test_a_rollout_predicts_the_episode_exactly_where_the_plan_saturates(tmp_path):
+    """The replay clips the planned action to the action bounds before the expert corrects it,
+    and so must the rollouts: a plan beyond a joint's range, corrected back inside by the
+    tracking-error gain, would otherwise be rolled out from the bound while the episode plays
+    the corrected command, and no rollout window would ever be reused."""
+    from pandora_data.robot.action import qpos_to_action
+    from pandora_data.robot.env import replay
+    from pandora_data.robot.expert import ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    midi = write_one_note_midi(tmp_path / "one.mid", seconds=1.0)
+    env = make_env(midi)
+    n = len(env.task._notes)
+    ik = HandsIK()
+    q_plan = np.zeros((n, ik.scene.model.nq))
+    act = qpos_to_action(q_plan)
+    lo, hi = _ranges(ik.scene)
+    deviation = 0  # the right wrist's side-to-side actuator (RoboPianist action 0), to one side
+    act[:, deviation] = hi[deviation] + 0.3
+    goal = np.zeros((n, 89), dtype=np.float32)  # nothing to play: every window is perfect
+    cfg = RetargetConfig(joint_ki=0.0, gate_mm=0.0)
+    expert = ClosedLoopExpert(ik, np.full((n, 10, 3), np.nan), np.full((n, 10), -1), goal,
+                              q_plan, ContactMap(env), cfg, act)
+    rep = replay(act, midi, env=env, controller=expert)
+    # The wrist went to the bound and the gain pulled the command back inside it.
+    assert (rep.actions[n // 2:, deviation] < hi[deviation] - 0.01).all()
+    # Each step went as the rollout before it predicted, so every window was continued.
+    assert expert.reused == n - 2
+    assert expert.rollout_steps[1] == 0

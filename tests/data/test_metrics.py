@@ -100,3 +100,27 @@ def test_coverage_counts_goal_on_steps_with_the_key_down():
     assert coverage(np.zeros((3, 88)), np.zeros((3, 89))) == 1.0  # no goal: nothing to hold
     with pytest.raises(ValueError):
         coverage(keys[:5], goal)
+
+
+def test_onset_f1_bound_never_falls_below_the_final_f1():
+    """After every prefix of an episode the bound is at least the whole episode's onset F1, and
+    it counts a goal onset as missed only once its tolerance has passed: a key that goes down
+    one step late still hits it."""
+    from pandora_data.metrics import ONSET_TOLERANCE_STEPS, onset_errors, onset_f1, onset_f1_bound
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        goal = rng.random((60, 88)) > 0.97
+        keys = goal.copy()
+        keys[rng.random((60, 88)) > 0.97] ^= True  # some wrong, some missing
+        keys = np.roll(keys, rng.integers(-1, 2), axis=0)  # early, on time or late
+        n_goal = onset_errors(goal, goal)[2]
+        final = onset_f1(keys, goal)["f1"]
+        for done in range(1, 61):
+            assert onset_f1_bound(keys[:done], goal[:done], n_goal) >= final - 1e-12
+    goal = np.zeros((10, 88), dtype=bool)
+    goal[3:6, 40] = True
+    late = np.roll(goal, ONSET_TOLERANCE_STEPS, axis=0)
+    assert onset_f1(late, goal)["f1"] == 1.0
+    assert onset_f1_bound(late[:3 + ONSET_TOLERANCE_STEPS], goal[:3 + ONSET_TOLERANCE_STEPS], 1) == 1.0
+    assert onset_f1_bound(np.zeros_like(goal), goal, 1) == 0.0  # silence: missed for good

@@ -366,3 +366,44 @@ def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
     assert full["rollouts_pruned"] == 0 and first["rollouts_pruned"] > 0
     assert first["lookahead_corrections"] == full["lookahead_corrections"]
     np.testing.assert_array_equal(actions, full_actions)
+
+
+def test_a_pass_that_cannot_be_kept_stops_early_and_changes_no_result(tmp_path, monkeypatch):
+    """The held plan's first pass stops once its onset F1 cannot come within the tie of the
+    configured plan's; the kept pass and its actions are those of a run with every pass played
+    to its end."""
+    import pandora_data.robot.env as env_mod
+
+    src = tmp_path / "chords.mid"
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    rng = np.random.default_rng(0)
+    t = 0.5
+    for _ in range(12):  # quick triads over a held bass: the held plan drops many onsets
+        root, dur = int(rng.integers(48, 72)), float(rng.choice([0.15, 0.3, 0.45]))
+        for p in (root, root + 4, root + 7):
+            inst.notes.append(pretty_midi.Note(80, p, t, t + dur))
+        inst.notes.append(pretty_midi.Note(80, int(rng.integers(36, 48)), t, t + 2 * dur))
+        t += dur
+    pm.instruments.append(inst)
+    pm.write(str(src))
+
+    def run(name: str) -> tuple[np.ndarray, dict]:
+        wd = SongDir.of(tmp_path / name, "chords")
+        write_demo_song(wd.root, src)
+        ctx = StageContext(song=Song(id="chords", midi=str(wd.aligned_midi)), wd=wd,
+                           options={"retarget.correction_passes": 1})
+        report = run_stage("retarget", ctx)
+        ep, _ = tables.read_table(wd.episode)
+        return ep["action"], report
+
+    actions, report = run("stopping")
+    stopped = [p for p in report["passes"] if "stopped_at" in p]
+    assert stopped and stopped[0]["plan"] == "held"
+    assert stopped[0]["stopped_at"] < report["frames"]
+    monkeypatch.setattr(env_mod, "onset_f1_bound", lambda *args, **kwargs: 1.0)
+    full_actions, full = run("full")
+    assert not any("stopped_at" in p for p in full["passes"])
+    assert full["passes"][1]["onset_f1"] < full["passes"][0]["onset_f1"] - 0.01
+    assert (report["plan"], report["best_pass"]) == (full["plan"], full["best_pass"])
+    np.testing.assert_array_equal(actions, full_actions)

@@ -95,3 +95,25 @@ def test_active_set_matches_the_general_bounded_solver():
         servo._box_lsq = saved
     assert ((u <= -0.1 + 1e-9) | (u >= 0.1 - 1e-9)).sum() > 20  # bounds do bind
     assert np.abs(u - ref).max() < 1e-3
+
+
+def test_active_set_settles_where_binding_everything_at_once_cycles(monkeypatch):
+    """A minute of music whose slide leans on its bounds more than half the time: binding and
+    freeing every step at once cycles on it; the active set still settles (no fallback to the
+    general solver, 10x slower) on the same optimum."""
+    import pandora_data.robot.servo as servo
+
+    model = ServoModel(0.225, 0.0126, _DT)
+    rng = np.random.default_rng(4)
+    t = 1200
+    target = np.cumsum(rng.normal(0.0, 0.03, t))
+    w = (rng.random(t) > 0.5) + 0.01
+    settled = []
+    box = servo._box_lsq
+    monkeypatch.setattr(servo, "_box_lsq", lambda *args: settled.append(box(*args)) or settled[-1])
+    u, _ = plan_commands(model, target, w, w, -0.1, 0.1)
+    assert settled[0] is not None
+    assert ((u <= -0.1 + 1e-9) | (u >= 0.1 - 1e-9)).sum() > t // 2
+    monkeypatch.setattr(servo, "_box_lsq", lambda *args: None)  # the general solver
+    ref, _ = plan_commands(model, target, w, w, -0.1, 0.1)
+    assert np.abs(u - ref).max() < 1e-3
