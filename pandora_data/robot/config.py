@@ -84,7 +84,9 @@ class RetargetConfig:
         relook_all: every pass's lookahead decides at every step. Off, a pass after the first
             keeps the corrections of the pass before and decides only where that pass missed or
             sounded a wrong onset: cheaper, but on nocturne (hold_steps 0) the learning passes
-            then went 0.839 -> 0.824 -> 0.823 onset F1 with wrong onsets 9 -> 20 -> 26.
+            then went 0.839 -> 0.824 -> 0.823 onset F1 with wrong onsets 9 -> 20 -> 26. With
+            exact rollouts (2026-12-21), off costs a fifth less and loses: twinkle, nocturne,
+            t13, v10 per-step F1 / onset F1 0.729 / 0.939 -> 0.687 / 0.916 on average.
         patience: stop the passes once this many in a row did not beat the best (count). With
             the lookahead release, 2 stops v10 and twinkle two passes early and changes no kept
             pass of the demo and fixture songs (4 never stopped early). Nocturne at 10.3 mm with
