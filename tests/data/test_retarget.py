@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pretty_midi
@@ -336,6 +337,16 @@ def test_the_kept_pass_holds_its_notes_without_losing_onsets_or_adding_wrong_one
     assert not better_pass(m(0.90, 0.59), kept, 0.90)
 
 
+def _retarget(work: Path, src: Path, options: dict) -> tuple[np.ndarray, dict]:
+    """The retarget stage of MIDI ``src`` as a demo song in ``work``: (its action, its report)."""
+    wd = SongDir.of(work, "chords")
+    write_demo_song(wd.root, src)
+    ctx = StageContext(song=Song(id="chords", midi=str(wd.aligned_midi)), wd=wd, options=options)
+    report = run_stage("retarget", ctx)
+    ep, _ = tables.read_table(wd.episode)
+    return ep["action"], report
+
+
 def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
     """Stopping a candidate's rollout once it cannot beat the best is exact: the pass applies the
     same actions as with every rollout played to its end."""
@@ -350,19 +361,12 @@ def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
     pm.instruments.append(inst)
     pm.write(str(src))
 
-    def run(name: str) -> tuple[np.ndarray, dict]:
-        wd = SongDir.of(tmp_path / name, "chords")
-        write_demo_song(wd.root, src)
-        ctx = StageContext(song=Song(id="chords", midi=str(wd.aligned_midi)), wd=wd,
-                           options={"retarget.correction_passes": 0,
-                                    "retarget.held_plan": False})
-        report = run_stage("retarget", ctx)
-        ep, _ = tables.read_table(wd.episode)
-        return ep["action"], report["passes"][0]
-
-    actions, first = run("pruned")
+    options = {"retarget.correction_passes": 0, "retarget.held_plan": False}
+    actions, report = _retarget(tmp_path / "pruned", src, options)
+    first = report["passes"][0]
     monkeypatch.setattr(ClosedLoopExpert, "_reachable", lambda self, goals, steps, s: 10**9)
-    full_actions, full = run("full")
+    full_actions, report = _retarget(tmp_path / "full", src, options)
+    full = report["passes"][0]
     assert full["rollouts_pruned"] == 0 and first["rollouts_pruned"] > 0
     assert first["lookahead_corrections"] == full["lookahead_corrections"]
     np.testing.assert_array_equal(actions, full_actions)
@@ -388,21 +392,13 @@ def test_a_pass_that_cannot_be_kept_stops_early_and_changes_no_result(tmp_path, 
     pm.instruments.append(inst)
     pm.write(str(src))
 
-    def run(name: str) -> tuple[np.ndarray, dict]:
-        wd = SongDir.of(tmp_path / name, "chords")
-        write_demo_song(wd.root, src)
-        ctx = StageContext(song=Song(id="chords", midi=str(wd.aligned_midi)), wd=wd,
-                           options={"retarget.correction_passes": 1})
-        report = run_stage("retarget", ctx)
-        ep, _ = tables.read_table(wd.episode)
-        return ep["action"], report
-
-    actions, report = run("stopping")
+    options = {"retarget.correction_passes": 1}
+    actions, report = _retarget(tmp_path / "stopping", src, options)
     stopped = [p for p in report["passes"] if "stopped_at" in p]
     assert stopped and stopped[0]["plan"] == "held"
     assert stopped[0]["stopped_at"] < report["frames"]
     monkeypatch.setattr(env_mod, "onset_f1_bound", lambda *args, **kwargs: 1.0)
-    full_actions, full = run("full")
+    full_actions, full = _retarget(tmp_path / "full", src, options)
     assert not any("stopped_at" in p for p in full["passes"])
     assert full["passes"][1]["onset_f1"] < full["passes"][0]["onset_f1"] - 0.01
     assert (report["plan"], report["best_pass"]) == (full["plan"], full["best_pass"])
