@@ -425,7 +425,7 @@ class HandsIK:
             raise RuntimeError("a reduced IK variable couples more than two joints")
         pair_var = np.array([c for c, r in enumerate(rows_of) if len(r) == 2], dtype=np.int64)
         w2 = cost ** 2
-        return {"qadr": qadr, "sel": sel, "side_bodies": side_bodies,
+        return {"qadr": qadr, "side_bodies": side_bodies,
                 "var_of_row": np.argmax(sel, axis=1), "q_first": qadr[[r[0] for r in rows_of]],
                 "pair_var": pair_var,
                 "q_second": np.array([qadr[rows_of[c][1]] for c in pair_var], dtype=np.int64),
