@@ -545,13 +545,13 @@ class HandsIK:
                 black = (p[:, 0] >= _BLACK_KEY_X_BAND[0]) & (p[:, 0] <= _BLACK_KEY_X_BAND[1])
                 margin = np.where([is_site for is_site, _ in points[:n_clear]],
                                   _CLEAR_TIP_M, _CLEAR_JOINT_M)
-                a_mat[:n_clear] = -self._reduce_rows(hand, jac[:n_clear, 2])
+                a_mat[:n_clear] = -self._reduce(hand, jac[:n_clear, 2])
                 rhs[:n_clear] = (p[:, 2] - np.where(black, self._black_top, self._white_top)
                                  - margin)
             if n_ineq > n_clear:
                 # sign * (y + Jy dz - c) >= margin  <=>  -sign Jy dz <= sign (y - c) - margin
                 sign = hand["side_sign"]
-                a_mat[n_clear:] = -sign * self._reduce_rows(hand, jac[n_clear:, 1])
+                a_mat[n_clear:] = -sign * self._reduce(hand, jac[n_clear:, 1])
                 rhs[n_clear:] = sign * (pos[n_clear:, 1] - self._split) - _SIDE_MARGIN_M
         h_mat[hand["diag"]] += _QP_DAMPING
         z = self.q[zq]
@@ -577,27 +577,18 @@ class HandsIK:
         return dz[hand["var_of_row"]]
 
     @staticmethod
-    def _reduce_rows(hand: dict, rows: np.ndarray) -> np.ndarray:
-        """(n, nz) single Jacobian rows (one coordinate of n points) in reduced variables."""
-        out = np.take(rows, hand["q_first"], axis=1)
-        pairs = hand["pair_var"]
-        if len(pairs):
-            out[:, pairs] += np.take(rows, hand["q_second"], axis=1)
-        return out
-
-    @staticmethod
     def _reduce(hand: dict, jac: np.ndarray) -> np.ndarray:
-        """(n, 3, nz) Jacobians in the hand's reduced variables, from (n, 3, nv) full ones.
+        """Jacobians in the hand's reduced variables: (..., nv) full ones to (..., nz).
 
         A variable is one joint or a coupled pair (its column the sum of the two): the same
         numbers as the product with the hand's selection matrix, with fewer operations.
         """
         # (Indexing the last axis leaves the result strided, and BLAS rounds a strided
         # product differently.)
-        out = np.ascontiguousarray(jac[:, :, hand["q_first"]])
+        out = np.ascontiguousarray(jac[..., hand["q_first"]])
         pairs = hand["pair_var"]
         if len(pairs):
-            out[:, :, pairs] += jac[:, :, hand["q_second"]]
+            out[..., pairs] += jac[..., hand["q_second"]]
         return out
 
     def solve(self, targets: np.ndarray, weights: np.ndarray | None = None,
