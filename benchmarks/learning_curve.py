@@ -8,7 +8,8 @@ own first training songs (seen). Prints, and writes as ``curve.md`` / ``curve.js
 of the IK nominal it corrects and of the expert demonstrations, on unseen and on seen songs.
 
     .venv/bin/python benchmarks/learning_curve.py --dataset /work/corpus/shards \\
-        --runs runs/curve --songs 5,15,50 [--max-steps 3000] [--seen 5] [-j 2]
+        --runs runs/curve --songs 5,15,50 [--max-steps 3000] [--seen 5] [-j 2] \\
+        [--train-args "--local-nominal"]
 
 A run whose ``eval/eval.json`` exists is not trained or evaluated again (delete it to redo).
 """
@@ -60,6 +61,8 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=3000, help="optimiser steps of every run")
     ap.add_argument("--seen", type=int, default=5, help="training songs also evaluated (seen)")
     ap.add_argument("-j", "--jobs", type=int, default=2)
+    ap.add_argument("--train-args", default="",
+                    help="further `pandora train` options of every run, e.g. '--local-nominal'")
     args = ap.parse_args()
     rows = []
     for n in (int(x) for x in args.songs.split(",")):
@@ -69,7 +72,7 @@ def main() -> None:
         if not (run / "train_state.pt").exists():
             _run([str(_BIN / "pandora"), "train", "--dataset", str(args.dataset), "--out", str(run),
                   "--split", "train", "--max-songs", str(n), "--max-steps", str(args.max_steps),
-                  "--no-progress", *_TRAIN_ARGS])
+                  "--no-progress", *_TRAIN_ARGS, *args.train_args.split()])
         train_s = time.perf_counter() - t0
         if not test_json.exists():
             _run([str(_BIN / "pandora"), "eval", "--checkpoint", str(run), "--dataset",

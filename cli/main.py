@@ -172,6 +172,9 @@ def train(
     nominal_cond: bool = typer.Option(False, "--nominal-cond/--no-nominal-cond",
                                       help="Condition on action.nominal (the IK plan's action) "
                                       "of the observed steps."),
+    local_nominal: bool = typer.Option(False, "--local-nominal/--no-local-nominal",
+                                       help="Give the denoiser action.nominal of every "
+                                       "predicted step, aligned with the chunk."),
     seed: int = typer.Option(0, help="Random seed."),
     max_steps: int | None = typer.Option(None, help="Stop after this many optimiser steps."),
     lr: float = typer.Option(1e-4, help="Peak learning rate."),
@@ -216,7 +219,7 @@ def train(
                       max_songs=max_songs)
     pcfg = PolicyConfig(down_dims=dims, residual=not no_residual,
                         use_fingertips=fingertips, use_nominal=nominal_cond,
-                        ddim_steps=ddim_steps, prediction=prediction)
+                        local_nominal=local_nominal, ddim_steps=ddim_steps, prediction=prediction)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)
     if summary["world_size"] > 1 and not _is_rank0():
         return

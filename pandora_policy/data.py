@@ -106,12 +106,16 @@ class Normalizer:
         use_fingertips: whether the conditioning includes ``observation.fingertips``.
         use_nominal: whether the conditioning includes ``action.nominal`` (the IK plan's action
             of the step, which the residual corrects).
+        local_nominal: whether the denoiser also sees ``action.nominal`` of every step of the
+            prediction window, step by step beside the chunk it denoises (:attr:`local_dim`
+            channels; appended to the flattened conditioning, see :func:`pack_local`).
     """
 
     features: dict[str, FeatureRange]
     residual: bool = True
     use_fingertips: bool = False
     use_nominal: bool = False
+    local_nominal: bool = False
 
     @property
     def obs_dim(self) -> int:
@@ -119,6 +123,17 @@ class Normalizer:
         n = STATE_DIM + (N_STEPS_LOOKAHEAD + 1) * GOAL_DIM
         n += self.features[FINGERTIPS].lo.size if self.use_fingertips else 0
         return n + (ACTION_DIM if self.use_nominal else 0)
+
+    @property
+    def local_dim(self) -> int:
+        """Channels per predicted step of the local conditioning (0: none)."""
+        return ACTION_DIM if self.local_nominal else 0
+
+    def local_frames(self, frames: dict[str, np.ndarray]) -> np.ndarray | None:
+        """Normalised per-step local conditioning (N, local_dim), or None without it."""
+        if not self.local_nominal:
+            return None
+        return self.features[NOMINAL].normalize(frames[NOMINAL]).astype(np.float32)
 
     def cond_frames(self, frames: dict[str, np.ndarray]) -> np.ndarray:
         """Normalised per-step conditioning (N, obs_dim) from per-frame features (N, ...)."""
@@ -143,6 +158,7 @@ class Normalizer:
             "residual": self.residual,
             "use_fingertips": self.use_fingertips,
             "use_nominal": self.use_nominal,
+            "local_nominal": self.local_nominal,
             "features": {k: v.to_json() for k, v in self.features.items()},
         }
 
@@ -151,7 +167,7 @@ class Normalizer:
         feats = {k: FeatureRange.from_json(v) for k, v in d["features"].items()}
         # Checkpoints from before the nominal conditioning have no "use_nominal".
         return cls(feats, bool(d["residual"]), bool(d["use_fingertips"]),
-                   bool(d.get("use_nominal", False)))
+                   bool(d.get("use_nominal", False)), bool(d.get("local_nominal", False)))
 
     def save(self, path: str | Path) -> None:
         from pandora_data.workdir import write_json
@@ -178,7 +194,7 @@ def _stats_range(stats: dict, name: str) -> FeatureRange:
 
 def fit_normalizer(
     reader: Any, episodes: Sequence[int], residual: bool = True, use_fingertips: bool = False,
-    use_nominal: bool = False,
+    use_nominal: bool = False, local_nominal: bool = False,
 ) -> Normalizer:
     """Builds the normaliser from the shard stats (and the training episodes for residuals)."""
     stats = reader.stats
@@ -191,7 +207,7 @@ def fit_normalizer(
     }
     if use_fingertips:
         feats[FINGERTIPS] = _stats_range(stats, FINGERTIPS)
-    if use_nominal:
+    if use_nominal or local_nominal:
         feats[NOMINAL] = _stats_range(stats, NOMINAL)
     if residual:
         lo = np.full(ACTION_DIM, np.inf, dtype=np.float64)
@@ -202,7 +218,7 @@ def fit_normalizer(
         feats[TARGET] = FeatureRange(lo, hi)
     else:
         feats[TARGET] = _stats_range(stats, ACTION)
-    return Normalizer(feats, residual, use_fingertips, use_nominal)
+    return Normalizer(feats, residual, use_fingertips, use_nominal, local_nominal)
 
 
 def split_episodes(
@@ -274,20 +290,35 @@ class Horizons:
         return np.clip(np.arange(start, start + self.n_pred), 0, n - 1)
 
 
+def pack_local(cond: np.ndarray, local: np.ndarray | None) -> np.ndarray:
+    """The flattened conditioning of one window: the observation window's ``cond`` (To*obs_dim,)
+    followed by the local conditioning of its prediction window (Tp, local_dim), flattened.
+
+    Packing both into one vector keeps every consumer of conditioning vectors (training,
+    fine-tuning's chunk buffer, the diagnostics) unchanged; the policy splits it again.
+    """
+    if local is None:
+        return cond.astype(np.float32)
+    return np.concatenate([cond.reshape(-1), local.reshape(-1)]).astype(np.float32)
+
+
 @dataclass
 class _Episode:
     cond: np.ndarray  # (N, obs_dim)
     target: np.ndarray  # (N, action_dim)
+    local: np.ndarray | None = None  # (N, local_dim)
 
 
 def _window(ep: _Episode, t: int, h: Horizons) -> tuple[np.ndarray, np.ndarray]:
     n = len(ep.cond)
-    return ep.cond[h.obs_index(t, n)].reshape(-1), ep.target[h.pred_index(t, n)]
+    pred = h.pred_index(t, n)
+    local = None if ep.local is None else ep.local[pred]
+    return pack_local(ep.cond[h.obs_index(t, n)].reshape(-1), local), ep.target[pred]
 
 
 def _load_episode(reader: Any, i: int, norm: Normalizer) -> _Episode:
     frames = reader.episode(i)
-    return _Episode(norm.cond_frames(frames), norm.target_frames(frames))
+    return _Episode(norm.cond_frames(frames), norm.target_frames(frames), norm.local_frames(frames))
 
 
 class WindowDataset(Dataset):

@@ -22,6 +22,7 @@ import numpy as np
 
 from pandora_data.dataset.layout import ALIGNED_MIDI_B64_KEY
 from pandora_data.errors import PandoraError
+from pandora_data.robot.env import as_stored
 from pandora_data.schema import CONTROL_TIMESTEP_S, GOAL_DIM, N_STEPS_LOOKAHEAD, NUM_KEYS
 
 from .data import GOAL, STATE
@@ -113,7 +114,9 @@ class SongEnv:
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
         """Applies one (clipped) action; returns (next observation, episode over)."""
         goal_now = np.asarray(self._ts.observation["goal"], dtype=np.float32)[:GOAL_DIM]
-        a = np.clip(np.asarray(action, dtype=np.float64), self.action_min, self.action_max)
+        # Rounded as the shards store actions, so a stored episode replays as it was recorded.
+        a = as_stored(np.clip(np.asarray(action, dtype=np.float64), self.action_min,
+                              self.action_max))
         self._ts = self.env.step(a)
         physics = self.env.physics
         piano = self.task.piano

@@ -135,8 +135,20 @@ def _window(history: deque, n_obs: int) -> dict[str, np.ndarray]:
     return {k: np.stack([f[k] for f in window]) for k in window[-1]}
 
 
+def _local(lane: _Lane, policy: DiffusionPolicy, t: int) -> dict[str, np.ndarray] | None:
+    """The prediction window's raw local frames at step ``t`` (the nominal of its Tp steps,
+    indexed as in training: past the episode's end the last step repeats), or None."""
+    if not policy.local_dim:
+        return None
+    h = policy.config.horizons
+    start = t - h.n_obs + 1
+    return {NOMINAL: np.stack([lane.actions.nominal_at(max(i, 0))
+                               for i in range(start, start + h.n_pred)])}
+
+
 def _sample_chunks(lanes: list[_Lane], policy: DiffusionPolicy, ddim_steps: int | None,
-                   eta: float | None, on_chunk: Callable | None, index: list[int]) -> None:
+                   eta: float | None, on_chunk: Callable | None, index: list[int],
+                   t: int) -> None:
     """One batched DDIM call for every lane whose chunk is used up (``index``: their numbers).
 
     Each lane's initial noise comes from its own generator, so a rollout's chunks do not
@@ -144,7 +156,8 @@ def _sample_chunks(lanes: list[_Lane], policy: DiffusionPolicy, ddim_steps: int 
     """
     h = policy.config.horizons
     ts = time.perf_counter()
-    cond = torch.cat([policy.cond_from_frames(_window(ln.history, h.n_obs)) for ln in lanes])
+    cond = torch.cat([policy.cond_from_frames(_window(ln.history, h.n_obs), _local(ln, policy, t))
+                      for ln in lanes])
     shape = (1, policy.config.n_pred, policy.config.action_dim)
     x_init = policy.config.temperature * torch.cat(
         [torch.randn(shape, generator=ln.gen, device="cpu") for ln in lanes])
@@ -198,7 +211,7 @@ def rollouts(
             due = [j for j in live
                    if lanes[j].chunk is None or lanes[j].ci >= policy.config.n_act]
             if due:
-                _sample_chunks([lanes[j] for j in due], policy, ddim_steps, eta, on_chunk, due)
+                _sample_chunks([lanes[j] for j in due], policy, ddim_steps, eta, on_chunk, due, t)
         for j in live:
             ln = lanes[j]
             if policy is None:

@@ -65,6 +65,13 @@ class PolicyConfig:
     # depends on where the plan wants the joints). Off by default: 5 chorales, 3000 steps, unseen
     # F1 0.433 with it against 0.452 without (README, "What to expect").
     use_nominal: bool = False
+    # The IK nominal of every step of the prediction window as local conditioning: channels beside
+    # the denoised chunk, aligned step by step (a linear probe of the residual at step t gains most
+    # from the plan at t-1, t and t+1; the global conditioning only sees the observed steps). It
+    # fits the training songs better (3000 steps, 5 chorales: loss 0.0067 against 0.0119) and
+    # generalises worse: unseen per-step F1 0.472 against 0.494 (5 songs), 0.495 against 0.507
+    # (15 songs; README, "What to expect"). Off by default.
+    local_nominal: bool = False
     action_dim: int = ACTION_DIM
     extra: dict = field(default_factory=dict)
 
@@ -93,17 +100,24 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         if normalizer.residual != config.residual:
             raise ValueError("normaliser and config disagree on residual targets")
+        if normalizer.local_nominal != config.local_nominal:
+            raise ValueError("normaliser and config disagree on the local nominal conditioning")
         self.config = config
         self.normalizer = normalizer
-        self.cond_dim = config.n_obs * normalizer.obs_dim
+        self.global_dim = config.n_obs * normalizer.obs_dim
+        self.local_dim = normalizer.local_dim
+        # The flattened conditioning: the observation window, then the local conditioning of
+        # the prediction window (:func:`pandora_policy.data.pack_local`).
+        self.cond_dim = self.global_dim + config.n_pred * self.local_dim
         self.unet = ConditionalUnet1D(
             config.action_dim,
-            self.cond_dim,
+            self.global_dim,
             config.down_dims,
             config.kernel_size,
             config.n_groups,
             config.step_embed_dim,
             config.cond_embed_dim,
+            self.local_dim,
         )
         self.unet.check_horizon(config.n_pred)
         config.horizons  # noqa: B018  (validates To/Tp/Ta)
@@ -119,13 +133,23 @@ class DiffusionPolicy(nn.Module):
     ) -> torch.Tensor:
         """DDPM denoising loss (epsilon or x0 target, per the config) on normalised ``target``
         (B, Tp, A) given ``cond`` (B, C)."""
-        cond_enc = self.unet.encode_cond(cond)
+        glob, local = self.split_cond(cond)
+        cond_enc = self.unet.encode_cond(glob)
 
         def model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self.unet.denoise(x, self.unet.film_params(t, cond_enc))
+            return self.unet.denoise(x, self.unet.film_params(t, cond_enc), local)
 
         return ddpm_loss(model, self.schedule, target, generator, reduction,
                          self.config.prediction)
+
+    def split_cond(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(global (B, To*obs_dim), local (B, Tp, local_dim) or None) of packed ``cond``."""
+        if cond.shape[-1] != self.cond_dim:
+            raise ValueError(f"conditioning has {cond.shape[-1]} values, expected {self.cond_dim}")
+        if not self.local_dim:
+            return cond, None
+        local = cond[:, self.global_dim:].reshape(len(cond), self.config.n_pred, self.local_dim)
+        return cond[:, :self.global_dim], local
 
     def forward(
         self, cond: torch.Tensor, target: torch.Tensor, generator: torch.Generator | None = None
@@ -155,7 +179,8 @@ class DiffusionPolicy(nn.Module):
         sampler = self.sampler(steps, eta)
         b = cond.shape[0]
         k = sampler.num_inference_steps
-        cond_enc = self.unet.encode_cond(cond)
+        glob, local = self.split_cond(cond)
+        cond_enc = self.unet.encode_cond(glob)
         # FiLM parameters of all K steps in one batched pass: (K*B) rows, then split per step.
         t_all = sampler.timesteps.to(cond.device).repeat_interleave(b)
         film_all = self.unet.film_params(t_all, cond_enc.repeat(k, 1))
@@ -163,12 +188,23 @@ class DiffusionPolicy(nn.Module):
                  for i in range(k)]
         shape = (b, self.config.n_pred, self.config.action_dim)
         return sampler.sample(
-            lambda i, x: self.unet.denoise(x, films[i]), shape, generator, cond.device, x_init
+            lambda i, x: self.unet.denoise(x, films[i], local), shape, generator, cond.device,
+            x_init
         )
 
-    def cond_from_frames(self, frames: dict[str, np.ndarray]) -> torch.Tensor:
-        """Flattened conditioning (1, To*obs_dim) from the last To raw observation frames."""
-        c = self.normalizer.cond_frames(frames).reshape(1, -1)
+    def cond_from_frames(self, frames: dict[str, np.ndarray],
+                         local_frames: dict[str, np.ndarray] | None = None) -> torch.Tensor:
+        """Flattened conditioning (1, cond_dim) from the last To raw observation frames and, for
+        a policy with local conditioning, the raw frames of the Tp predicted steps
+        (``local_frames``: ``action.nominal`` (Tp, 45))."""
+        from .data import pack_local
+
+        local = None
+        if self.local_dim:
+            if local_frames is None:
+                raise ValueError("this policy needs the nominal of the prediction window")
+            local = self.normalizer.local_frames(local_frames)
+        c = pack_local(self.normalizer.cond_frames(frames).reshape(-1), local).reshape(1, -1)
         if c.shape[1] != self.cond_dim:
             raise ValueError(f"conditioning has {c.shape[1]} values, expected {self.cond_dim}")
         return torch.from_numpy(c).to(self.device)
@@ -183,9 +219,12 @@ class DiffusionPolicy(nn.Module):
         steps: int | None = None,
         eta: float | None = None,
         generator: torch.Generator | None = None,
+        local_frames: dict[str, np.ndarray] | None = None,
     ) -> np.ndarray:
-        """Un-normalised target chunk (Tp, A) from the last To observation frames."""
-        y = self.sample_normalized(self.cond_from_frames(frames), steps, eta, generator)[0]
+        """Un-normalised target chunk (Tp, A) from the last To observation frames (and the
+        predicted steps' ``local_frames``, see :meth:`cond_from_frames`)."""
+        y = self.sample_normalized(self.cond_from_frames(frames, local_frames), steps, eta,
+                                   generator)[0]
         return self.normalizer.features["target"].unnormalize(y.float().cpu().numpy())
 
 

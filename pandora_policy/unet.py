@@ -101,6 +101,9 @@ class ConditionalUnet1D(nn.Module):
         step_embed_dim: diffusion-step embedding size.
         cond_embed_dim: size of the conditioning after its MLP encoder (0: use it raw, as in
             Diffusion Policy; a small MLP compresses the large, sparse goal piano roll).
+        local_dim: channels of per-step local conditioning, concatenated to the denoised
+            sequence at the input (0: none). Unlike the global conditioning, which FiLM spreads
+            over the whole chunk, it stays aligned with the step it describes.
     """
 
     def __init__(
@@ -112,8 +115,10 @@ class ConditionalUnet1D(nn.Module):
         n_groups: int = _DEFAULT_GROUPS,
         step_embed_dim: int = 128,
         cond_embed_dim: int = 256,
+        local_dim: int = 0,
     ) -> None:
         super().__init__()
+        self.local_dim = int(local_dim)
         down_dims = tuple(int(d) for d in down_dims)
         if not down_dims:
             raise ValueError("down_dims must not be empty")
@@ -143,7 +148,7 @@ class ConditionalUnet1D(nn.Module):
         def block(c_in: int, c_out: int) -> ConditionalResidualBlock1D:
             return ConditionalResidualBlock1D(c_in, c_out, film_dim, kernel_size, n_groups)
 
-        all_dims = (action_dim, *down_dims)
+        all_dims = (action_dim + self.local_dim, *down_dims)
         in_out = list(zip(all_dims[:-1], all_dims[1:], strict=True))
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(in_out):
@@ -207,9 +212,16 @@ class ConditionalUnet1D(nn.Module):
         return [b.film(emb) for b in self._blocks]
 
     def denoise(
-        self, x: torch.Tensor, film: Sequence[tuple[torch.Tensor, torch.Tensor]]
+        self, x: torch.Tensor, film: Sequence[tuple[torch.Tensor, torch.Tensor]],
+        local: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Predicts noise for ``x`` (B, Tp, action_dim) given precomputed FiLM parameters."""
+        """Predicts noise for ``x`` (B, Tp, action_dim) given precomputed FiLM parameters and,
+        where the net has local conditioning, ``local`` (B, Tp, local_dim)."""
+        if self.local_dim:
+            if local is None or local.shape[-1] != self.local_dim:
+                raise ValueError(f"this U-Net needs local conditioning of {self.local_dim} "
+                                 "channels per step")
+            x = torch.cat([x, local.to(x.dtype)], dim=-1)
         h = x.transpose(1, 2)
         skips = []
         i = 0
@@ -230,7 +242,9 @@ class ConditionalUnet1D(nn.Module):
             h = upsample(h)
         return self.final(torch.cat([h, skips.pop()], dim=1)).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Predicted noise (B, Tp, action_dim) for noisy ``x``, steps ``k`` (B,), ``cond`` (B, C)."""
+    def forward(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor,
+                local: torch.Tensor | None = None) -> torch.Tensor:
+        """Predicted noise (B, Tp, action_dim) for noisy ``x``, steps ``k`` (B,), ``cond`` (B, C)
+        and the local conditioning ``local`` (B, Tp, local_dim) where the net has it."""
         self.check_horizon(x.shape[1])
-        return self.denoise(x, self.film_params(k, self.encode_cond(cond)))
+        return self.denoise(x, self.film_params(k, self.encode_cond(cond)), local)

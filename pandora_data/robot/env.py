@@ -24,10 +24,23 @@ from pandora_data.metrics import (
     robopianist_prf,
 )
 from pandora_data.schema import CONTROL_TIMESTEP_S as _CONTROL_TIMESTEP_S
-from pandora_data.schema import GOAL_DIM
+from pandora_data.schema import DATA_FEATURES, GOAL_DIM
 from pandora_data.schema import N_STEPS_LOOKAHEAD as _N_STEPS_LOOKAHEAD
 
 _STOP_CHECK_STEPS = 10  # a replay with stop_below checks its onset F1 bound this often (steps)
+# The precision the shards store actions in (``action``, ``action.nominal``).
+_STORED_ACTION_DTYPE = np.dtype(DATA_FEATURES["action"].dtype)
+
+
+def as_stored(action: np.ndarray) -> np.ndarray:
+    """``action`` rounded to the precision the shards store it in, as float64.
+
+    Every action the physics is given goes through this first, so that an episode's stored
+    actions, replayed, are exactly the commands it was played with. The physics is chaotic:
+    rounding a closed-loop expert's commands to float32 only when writing them changed chorale
+    bwv269's replay from 27 wrong onsets to 75.
+    """
+    return np.asarray(action, dtype=np.float64).astype(_STORED_ACTION_DTYPE).astype(np.float64)
 
 
 def make_env(
@@ -137,7 +150,7 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
     if len(actions) < n:
         actions = np.concatenate([actions, np.repeat(actions[-1:], n - len(actions), axis=0)])
     spec = env.action_spec()
-    actions = np.clip(actions[:n], spec.minimum, spec.maximum)
+    actions = as_stored(np.clip(actions[:n], spec.minimum, spec.maximum))
     ts = env.reset()
     physics = env.physics
     sites_r, sites_l = task.right_hand.fingertip_sites, task.left_hand.fingertip_sites
@@ -151,7 +164,7 @@ def replay(actions: np.ndarray, midi_path: Path | str, env=None,
     t0 = time.perf_counter()
     for k, a in enumerate(actions):
         if controller is not None:
-            a = np.clip(controller.act(k, a, env), spec.minimum, spec.maximum)
+            a = as_stored(np.clip(controller.act(k, a, env), spec.minimum, spec.maximum))
         applied.append(a)
         obs = ts.observation
         g = np.asarray(obs["goal"]).reshape(-1, GOAL_DIM)

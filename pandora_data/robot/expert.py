@@ -16,6 +16,7 @@ import numpy as np
 from pandora_data import schema
 from pandora_data.metrics import ONSET_TOLERANCE_STEPS
 from pandora_data.robot.action import FOREARM_ACTIONS
+from pandora_data.robot.env import as_stored
 from pandora_data.robot.schedule import press_starts, step_before
 
 _GATE_LIFT_M = 0.03
@@ -114,12 +115,13 @@ class ClosedLoopExpert:
         self.goal = goal[:, :schema.NUM_KEYS] > 0.5
         self.q_plan = q_plan
         self.mat, self.lo, self.hi = _action_map(ik.scene)
-        # The replay clips the planned action to the action bounds before handing it over
-        # (:func:`~pandora_data.robot.env.replay`): so do the rollouts, or they would start from
-        # a different command wherever the plan saturates and drift from the episode.
+        # The replay clips the planned action to the action bounds and rounds it to the stored
+        # precision before handing it over (:func:`~pandora_data.robot.env.replay`): so do the
+        # rollouts, or they would start from a different command and drift from the episode.
         self.plan = np.array(plan_actions, dtype=np.float64)
         self.plan[:, :schema.ACTION_DIM - 1] = np.clip(self.plan[:, :schema.ACTION_DIM - 1],
                                                        self.lo, self.hi)
+        self.plan = as_stored(self.plan)
         self.cmap = cmap
         # Answers that depend on the plan only (online IK re-solves, forearm MPC laws), shared
         # by the rollouts and by every pass over the same plan.
@@ -223,7 +225,7 @@ class ClosedLoopExpert:
             a[:schema.ACTION_DIM - 1] += self._resolve(k, dz, dy)
             self.resolves += 1
         a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
-        return a
+        return as_stored(a)  # what the replay applies (and stores), in the rollouts too
 
     def _mpc_law(self, k: int, i: int) -> tuple[float, np.ndarray]:
         """Forearm action i's MPC law at step k (:func:`~pandora_data.robot.servo.mpc_law`)."""

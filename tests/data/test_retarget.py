@@ -72,11 +72,13 @@ def test_stage_writes_episode_and_report(song_dir):
     assert (ep["observation.fingertips_source"] == schema.FINGERTIPS_PLANNER).all()
     extra, _ = tables.read_table(song_dir.root / "retarget_extra.parquet")
     assert extra["targets"].shape == (n, 10, 3)
-    # The recorded action is the closed-loop expert's applied command: open loop it replays the
-    # same performance.
+    # The recorded action is the closed-loop expert's applied command, to the bit: open loop it
+    # replays the same physics (the same joints every step), not just the same key presses.
     from pandora_data.robot.env import replay
 
     again = replay(ep["action"], song_dir.aligned_midi)
+    assert np.array_equal(again.actions, ep["action"])
+    assert np.array_equal(again.joints_before, ep["observation.state"])
     assert np.array_equal(again.key_states, extra["key_states"])
     assert again.metrics["onset_f1"] == pytest.approx(report["replay"]["onset_f1"], abs=1e-4)
     # A second run with the same inputs is skipped by hash.

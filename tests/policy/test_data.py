@@ -100,6 +100,29 @@ def test_windows_pad_at_edges_and_align_obs_with_actions(shards: Path) -> None:
     assert np.allclose(last["target"][-1].numpy(), target[-1])  # end padded with the last frame
 
 
+def test_local_nominal_windows_carry_the_nominal_of_the_predicted_steps(shards: Path) -> None:
+    reader = open_shards(shards)
+    norm = fit_normalizer(reader, [0], local_nominal=True)
+    plain = fit_normalizer(reader, [0])
+    assert norm.obs_dim == plain.obs_dim and norm.local_dim == 45 and plain.local_dim == 0
+    h = Horizons(2, 16, 8)
+    ds = WindowDataset(reader, [0], norm, h)
+    ep = reader.episode(0)
+    n = len(ep["action"])
+    local = norm.features["action.nominal"].normalize(ep["action.nominal"])
+    for t in (0, 5, n - 1):
+        item = ds[t]
+        glob, loc = item["cond"][:2 * norm.obs_dim], item["cond"][2 * norm.obs_dim:]
+        assert np.array_equal(glob.numpy(), WindowDataset(reader, [0], plain, h)[t]["cond"].numpy())
+        idx = np.clip(np.arange(t - 1, t + 15), 0, n - 1)  # the target's steps
+        assert np.allclose(loc.numpy().reshape(16, 45), local[idx])
+    back = Normalizer.from_json(norm.to_json())
+    assert back.local_nominal and back.local_dim == 45
+    old = norm.to_json()
+    del old["local_nominal"]  # a checkpoint from before the option
+    assert not Normalizer.from_json(old).local_nominal
+
+
 def test_horizons_validate() -> None:
     with pytest.raises(ValueError):
         Horizons(2, 8, 8)

@@ -128,19 +128,20 @@ def test_episode_midi_and_song_env_observations(song, tmp_path: Path) -> None:
 
 
 def _stub_policy(shards: Path, residual: bool, y: np.ndarray,
-                 conds: list | None = None) -> DiffusionPolicy:
+                 conds: list | None = None, local: bool = False) -> DiffusionPolicy:
     """A real policy whose DDIM sampler is replaced by a known normalised chunk ``y`` (Tp, A),
     with a target normaliser far from the identity (asymmetric, a different range per action);
-    a residual one is conditioned on the nominal. ``conds`` collects the conditioning it gets."""
+    a residual one is conditioned on the nominal (``local``: of the predicted steps as well).
+    ``conds`` collects the conditioning it gets."""
     reader = open_shards(shards)
-    norm = fit_normalizer(reader, [0], residual, use_nominal=residual)
+    norm = fit_normalizer(reader, [0], residual, use_nominal=residual, local_nominal=local)
     norm.features["target"] = FeatureRange(np.full(ACTION_DIM, -0.2),
                                            np.linspace(0.1, 0.5, ACTION_DIM))
     if residual:  # the fixture's nominal is constant: give its normaliser a range
         norm.features["action.nominal"] = FeatureRange(np.full(ACTION_DIM, -1.0),
                                                        np.full(ACTION_DIM, 1.0))
     cfg = PolicyConfig(down_dims=(32, 64), cond_embed_dim=32, step_embed_dim=16, ddim_steps=2,
-                       residual=residual, use_nominal=residual)
+                       residual=residual, use_nominal=residual, local_nominal=local)
     policy = DiffusionPolicy(cfg, norm)
     known = torch.from_numpy(y)
 
@@ -153,15 +154,20 @@ def _stub_policy(shards: Path, residual: bool, y: np.ndarray,
     return policy
 
 
+def _ramped_nominal(shards: Path, rise: float) -> tuple:
+    """(reader, episode 0, its nominal plus a ramp rising by ``rise``): a nominal that changes
+    every step, so that the step each chunk sees it at is checked."""
+    reader = open_shards(shards)
+    ep = reader.episode(0)
+    ramp = np.linspace(0.0, rise, len(ep["action.nominal"]), dtype=np.float32)[:, None]
+    return reader, ep, ep["action.nominal"] + ramp
+
+
 @pytest.mark.parametrize("residual", [True, False])
 def test_executed_action_is_nominal_plus_unnormalised_prediction(song, tmp_path: Path,
                                                                  residual: bool) -> None:
     shards, _ = song
-    reader = open_shards(shards)
-    ep = reader.episode(0)
-    # A nominal that changes every step, so that the step each chunk sees it at is checked.
-    ramp = np.linspace(0.0, 0.05, len(ep["action.nominal"]), dtype=np.float32)[:, None]
-    nominal = ep["action.nominal"] + ramp
+    reader, ep, nominal = _ramped_nominal(shards, 0.05)
     cfg = PolicyConfig()
     y = np.linspace(-0.9, 0.7, cfg.n_pred * ACTION_DIM, dtype=np.float32).reshape(
         cfg.n_pred, ACTION_DIM)
@@ -185,6 +191,36 @@ def test_executed_action_is_nominal_plus_unnormalised_prediction(song, tmp_path:
             seen = cond.reshape(cfg.n_obs, norm.obs_dim)[:, -ACTION_DIM:]
             want = norm.features["action.nominal"].normalize(nominal[[max(t - 1, 0), t]])
             np.testing.assert_allclose(seen, want, atol=1e-5, err_msg=f"chunk {c}")
+
+
+def test_local_nominal_conditioning_is_the_training_window_of_each_chunk(song, tmp_path: Path
+                                                                          ) -> None:
+    """In closed loop a chunk at step t sees the nominal of steps t-To+1 .. t-To+Tp (the last
+    one repeated past the end), normalised, exactly as its training window packs it."""
+    from pandora_policy.data import _Episode, _window
+
+    shards, _ = song
+    reader, ep, nominal = _ramped_nominal(shards, 0.5)
+    cfg = PolicyConfig()
+    conds: list[np.ndarray] = []
+    policy = _stub_policy(shards, True, np.zeros((cfg.n_pred, ACTION_DIM), np.float32), conds,
+                          local=True)
+    env = SongEnv(episode_midi(reader.episode_meta(0), tmp_path))
+    res = rollout(env, nominal, policy)
+    norm, h = policy.normalizer, policy.config.horizons
+    frames = {**ep, "action.nominal": nominal}
+    train_ep = _Episode(norm.cond_frames(frames), norm.target_frames(frames),
+                        norm.local_frames(frames))
+    assert len(conds) == res.chunks > 2
+    for c, cond in enumerate(conds):
+        t = c * cfg.n_act
+        window, _ = _window(train_ep, t, h)
+        assert cond.shape == (1, policy.cond_dim) == (1, window.size)
+        # The observations differ (closed loop); the local part is the plan's, known ahead.
+        np.testing.assert_allclose(cond[0, policy.global_dim:], window[policy.global_dim:],
+                                   atol=1e-6, err_msg=f"chunk {c}")
+    last = conds[-1][0, policy.global_dim:].reshape(cfg.n_pred, ACTION_DIM)
+    assert np.allclose(last[-1], norm.local_frames({"action.nominal": nominal[-1:]})[0])
 
 
 def test_residual_actions_add_the_residual_to_the_nominal() -> None:

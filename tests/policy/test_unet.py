@@ -63,3 +63,20 @@ def test_step_embedding_distinguishes_steps() -> None:
     emb = SinusoidalPosEmb(16)(torch.arange(100))
     assert emb.shape == (100, 16)
     assert torch.cdist(emb, emb).fill_diagonal_(1.0).min() > 1e-3
+
+
+def test_local_conditioning_reaches_the_output_around_its_own_step() -> None:
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(45, 20, _TINY, cond_embed_dim=32, step_embed_dim=16,
+                            local_dim=7).eval()
+    x, k, c = torch.randn(1, 16, 45), torch.tensor([10]), torch.randn(1, 20)
+    local = torch.randn(1, 16, 7)
+    moved = local.clone()
+    moved[0, 12] += 1.0  # one step's local conditioning changes
+    with torch.no_grad():
+        y, y_moved = net(x, k, c, local), net(x, k, c, moved)
+    change = (y_moved - y).abs().mean(-1)[0]
+    assert change[12] > 1e-3
+    assert int(change.argmax()) in range(10, 15)  # read at (around) its own step
+    with pytest.raises(ValueError, match="local conditioning"):
+        net(x, k, c)
