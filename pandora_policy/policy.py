@@ -22,7 +22,7 @@ from torch import nn
 from pandora_data.errors import PandoraError
 from pandora_data.schema import ACTION_DIM
 
-from .data import Horizons, Normalizer
+from .data import Horizons, Normalizer, pack_local
 from .diffusion import DDIMSampler, NoiseSchedule, ddpm_loss
 from .unet import ConditionalUnet1D
 
@@ -197,8 +197,6 @@ class DiffusionPolicy(nn.Module):
         """Flattened conditioning (1, cond_dim) from the last To raw observation frames and, for
         a policy with local conditioning, the raw frames of the Tp predicted steps
         (``local_frames``: ``action.nominal`` (Tp, 45))."""
-        from .data import pack_local
-
         local = None
         if self.local_dim:
             if local_frames is None:
