@@ -332,9 +332,12 @@ def _toml_str(s: str) -> str:
 # on the same 8 chorales (2026-12-19) per-step F1 0.680 -> 0.720 (all 8 higher), onset F1 0.844
 # -> 0.857 (6 of 8 higher), coverage 0.577 -> 0.636, wrong onsets 33.4 -> 31.6 per song, for a
 # sixth more CPU (0.57 -> 0.67 CPU s per s of music that day).
+# The lookahead's timing corrections (``lookahead_timing``, on in the stage's defaults) would
+# raise per-step F1 here too, but less than the CPU they cost: on 6 test chorales (2026-12-21)
+# 0.712 -> 0.729 (5 of 6 higher), onset F1 0.850 -> 0.844, for 41 % more CPU; so they are off.
 CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False, "lookahead_release": False,
                            "jump_m": 1.0, "hold_tol_mm": 6.0, "joint_ki": 0.3,
-                           "lookahead_hold_down": True}
+                           "lookahead_hold_down": True, "lookahead_timing": False}
 
 
 def manifest_text(pieces: list[CorpusPiece], title: str) -> str:

@@ -108,6 +108,19 @@ class RetargetConfig:
             0.940 (the held plan now wins), t13 0.587 / 0.886 -> 0.559 / 0.891, nocturne 0.648 /
             0.924 -> 0.618 / 0.903: the plan and pass the stage keeps flip, so the stage keeps it
             off; the corpus preset turns it on.
+        lookahead_timing: the lookahead also scores its rollouts on RoboPianist's per-step F1
+            (below the onsets: an onset won or a wrong one avoided always counts for more), also
+            corrects windows whose onsets all went well where their keys are off the goal, and
+            tries two timing corrections where the base rollout shows a key off its goal: a
+            press led before its goal onset comes down one step later, and a key the plan lets
+            go while its goal still holds it is held one more step (again at the next step,
+            while the rollouts favour it). Stage defaults, kept pass, per-step F1 / onset F1 /
+            wrong onsets off -> on (2026-12-21): twinkle 0.935 / 1.000 / 0 -> 0.953 / 1.000 / 0,
+            nocturne 0.631 / 0.917 / 7 -> 0.666 / 0.920 / 4, t13 0.568 / 0.895 / 28 -> 0.653 /
+            0.901 / 24, v10 0.767 / 0.936 / 4 -> 0.703 / 0.953 / 9 (the configured plan now wins
+            the first pass over the held one), for 43 % more CPU. In the corpus preset (one
+            pass) on 6 chorales 0.712 / 0.850 -> 0.729 / 0.844 for 41 % more: the preset keeps
+            it off.
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -139,6 +152,7 @@ class RetargetConfig:
     patience: int = 2
     hold_tol_mm: float | None = None
     lookahead_hold_down: bool = False
+    lookahead_timing: bool = True
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""

@@ -30,6 +30,9 @@ LOOKAHEAD_STEPS = 5
 _DECIDE_AHEAD = 2  # corrections are chosen for the presses starting 1 and 2 steps ahead
 _LOOK_DEEPER_M = 0.005
 _LOOKAHEAD_ROUNDS = 2
+# With ``retarget.lookahead_timing`` a rollout's per-step F1 (summed over its at most
+# LOOKAHEAD_STEPS steps) counts this much: less in all than one onset.
+_STEP_WEIGHT = 1.0 / (LOOKAHEAD_STEPS + 1)
 _LOOK_LIFT_M = 0.02
 _FINGERS_PER_HAND = 5
 _MPC_STEPS = 12  # forearm MPC horizon (0.6 s: longer than the servo's settling time)
@@ -107,7 +110,7 @@ class ClosedLoopExpert:
 
     def __init__(self, ik, targets, led, goal, q_plan, cmap, cfg, plan_actions,
                  clear=None, arm=None, feedforward=None, memo: dict | None = None,
-                 corrections: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 corrections: tuple[np.ndarray, ...] | None = None,
                  decide_at: np.ndarray | None = None):
         from pandora_data.robot.action import _action_map
 
@@ -159,13 +162,18 @@ class ClosedLoopExpert:
             # RoboPianist resets the hands to q = 0, at rest.
             "arm": np.zeros((2, len(FOREARM_ACTIONS))) if arm else None,
         }
-        # The lookahead's chosen corrections (m, m, gate off), or a pass before's where given.
-        if corrections is None:
-            self.mod_z = np.zeros((n, schema.NUM_FINGERS))
-            self.mod_y = np.zeros((n, schema.NUM_FINGERS))
-            self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
-        else:
-            self.mod_z, self.mod_y, self.nogate = (np.array(c) for c in corrections)
+        # The lookahead's chosen corrections (m, m, gate off, steps back), or a pass before's
+        # where given. ``back[k, f] = b > 0``: at step k finger f plays the plan of step k - b
+        # (its target and clear flag): a press come down later, a hold kept longer.
+        self.mod_z = np.zeros((n, schema.NUM_FINGERS))
+        self.mod_y = np.zeros((n, schema.NUM_FINGERS))
+        self.nogate = np.zeros((n, schema.NUM_FINGERS), dtype=bool)
+        self.back = np.zeros((n, schema.NUM_FINGERS), dtype=np.int64)
+        if corrections is not None:
+            given = [np.array(c) for c in corrections]
+            self.mod_z, self.mod_y, self.nogate = given[:3]
+            if len(given) > 3:
+                self.back = given[3].astype(np.int64)
         # Steps at which the lookahead decides (None: every step).
         self.decide_at = decide_at
         # The last base rollout (its step, the corrections' version, per-step outcomes) and the
@@ -180,6 +188,8 @@ class ClosedLoopExpert:
         self.lookahead = cfg.lookahead
         self.release = cfg.lookahead_release
         self.hold_down = cfg.lookahead_hold_down
+        self.timing = cfg.lookahead_timing
+        self._last_active: list[np.ndarray] = []  # the last scored rollout's key states
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
         self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)
@@ -204,9 +214,10 @@ class ClosedLoopExpert:
         self._observe(k, self.view, record=True)
 
     @property
-    def corrections(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The lookahead's chosen corrections of this pass: (dz, dy (T, 10) m, gate off (T, 10))."""
-        return self.mod_z, self.mod_y, self.nogate
+    def corrections(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The lookahead's chosen corrections of this pass: (dz, dy (T, 10) m, gate off (T, 10),
+        steps back (T, 10))."""
+        return self.mod_z, self.mod_y, self.nogate, self.back
 
     def _act(self, k: int, a: np.ndarray) -> np.ndarray:
         st = self.state
@@ -221,8 +232,9 @@ class ClosedLoopExpert:
         lift = np.where(self.nogate[k] & (st["lift"] == _GATE_LIFT_M), 0.0, st["lift"])
         dz = lift - st["deep"] + self.mod_z[k]
         dy = st["shift"] + self.mod_y[k]
-        if dz.any() or dy.any():
-            a[:schema.ACTION_DIM - 1] += self._resolve(k, dz, dy)
+        back = self.back[k]
+        if dz.any() or dy.any() or back.any():
+            a[:schema.ACTION_DIM - 1] += self._resolve(k, dz, dy, back)
             self.resolves += 1
         a[:schema.ACTION_DIM - 1] = np.clip(a[:schema.ACTION_DIM - 1], self.lo, self.hi)
         return as_stored(a)  # what the replay applies (and stores), in the rollouts too
@@ -240,20 +252,29 @@ class ClosedLoopExpert:
             self.memo[key] = law
         return law
 
-    def _resolve(self, k: int, dz: np.ndarray, dy: np.ndarray) -> np.ndarray:
-        """Action change of step k's IK with its targets moved by dz (up) and dy (m).
+    def _resolve(self, k: int, dz: np.ndarray, dy: np.ndarray,
+                 back: np.ndarray | None = None) -> np.ndarray:
+        """Action change of step k's IK with its targets moved by dz (up) and dy (m), and the
+        fingers with ``back[f] = b > 0`` given the target and clear flag of step k - b.
 
         The IK starts from the plan's pose of the step, so the same request always has the
         same answer: it is solved once (rollouts and later passes ask again).
         """
-        key = (k, dz.tobytes(), dy.tobytes())
+        swapped = np.zeros(0, dtype=np.int64) if back is None else np.nonzero(back)[0]
+        key = (k, dz.tobytes(), dy.tobytes(), back.tobytes() if len(swapped) else b"")
         out = self.memo.get(key)
         if out is None:
             tg = self.targets[k].copy()
+            clear = None if self.clear is None else self.clear[k].copy()
+            if len(swapped):
+                src = k - back[swapped]
+                tg[swapped] = self.targets[src, swapped]
+                if clear is not None:
+                    clear[swapped] = self.clear[src, swapped]
             tg[:, 2] += dz
             tg[:, 1] += dy
             self.ik.reset(self.q_plan[k])
-            q, _ = self.ik.solve(tg, clear=None if self.clear is None else self.clear[k])
+            q, _ = self.ik.solve(tg, clear=clear)
             out = self.mat @ (q - self.q_plan[k])
             self.memo[key] = out
         return out
@@ -267,6 +288,11 @@ class ClosedLoopExpert:
             vel = view.velocities()
             st["arm"] = np.stack([lengths[FOREARM_ACTIONS], vel[FOREARM_ACTIONS]])
         error = self.want[k] - lengths
+        # A finger playing another step's plan (``back``) is not tracking this step's: its
+        # error neither corrects the next command nor teaches the feed-forward.
+        swapped = self.actuator_finger >= 0
+        swapped[swapped] = self.back[k][self.actuator_finger[swapped]] > 0
+        error[swapped] = 0.0
         if record:
             self.tracking_error[k] = error
         n = len(self.goal)
@@ -350,8 +376,8 @@ class ClosedLoopExpert:
         sim = self.sim
         end = min(k + LOOKAHEAD_STEPS, len(self.goal))
         goals = self._goal_window(k, end)
-        if bound is not None and len(goals) <= bound:
-            return len(goals), [], set(), set(), False
+        if bound is not None and self._best_possible(k, end, goals) <= bound:
+            return self._best_possible(k, end, goals), [], set(), set(), False, False
         saved = copy.deepcopy(self.state)
         resolves = self.resolves
         steps = self._reuse(k) if base else None
@@ -363,18 +389,19 @@ class ClosedLoopExpert:
             self.rollout_steps[int(not base)] += 1
             sim.step(self._act(s, self.plan[s]))
             self._observe(s, sim, record=False)
-            new = np.nonzero(sim.activation() & ~before)[0]
+            after = sim.activation()
+            new = np.nonzero(after & ~before)[0]
             touches = self.cmap.touches(sim) if len(new) else []
             played = [(s, int(key), {f for kk, f in touches if kk == key}) for key in new]
             snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state))
-            steps.append((played, sim.tips(), snap))
+            steps.append((played, sim.tips(), snap, self._step_f1(s, after), after))
             if bound is not None and s + 1 < end:
-                reachable = self._reachable(goals, steps, s)
+                reachable = self._reachable(goals, steps, s, end)
                 if reachable <= bound:
                     self.state = saved
                     self.resolves = resolves
                     self.pruned += 1
-                    return reachable, [], set(), set(), False
+                    return reachable, [], set(), set(), False, False
         if base:
             import mujoco
 
@@ -417,21 +444,40 @@ class ClosedLoopExpert:
         return [(ps, pk) for ps, pk in played
                 if not self.goal_onsets[max(ps - tol, 0):ps + tol + 1, pk].any()]
 
-    def _reachable(self, goals: list[tuple[int, int]], steps: list, s: int) -> int:
+    def _reachable(self, goals: list[tuple[int, int]], steps: list, s: int, end: int) -> float:
         """The best score a rollout can still reach after playing its ``steps`` up to step s:
-        the goal onsets hit or still within reach of a later step, minus the wrong onsets."""
+        the goal onsets hit or still within reach of a later step, minus the wrong onsets (and,
+        with ``lookahead_timing``, the per-step part: the steps played, then every
+        later one perfect)."""
         tol = ONSET_TOLERANCE_STEPS
         played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
         reach = sum(t + tol > s or any(key == pk and abs(ps - t) <= tol for ps, pk in played)
                     for t, key in goals)
-        return reach - len(self._wrong(played))
+        out = reach - len(self._wrong(played))
+        if self.timing:
+            out += _STEP_WEIGHT * (sum(step[3] for step in steps) + end - 1 - s)
+        return out
+
+    def _best_possible(self, k: int, end: int, goals: list[tuple[int, int]]) -> float:
+        """The score of a perfect rollout from k to ``end``."""
+        return len(goals) + (_STEP_WEIGHT * (end - k) if self.timing else 0.0)
+
+    def _step_f1(self, s: int, active: np.ndarray) -> float:
+        """RoboPianist's F1 of step s's key states (:func:`~pandora_data.metrics.robopianist_prf`
+        of one step: 1 where neither the goal nor the keys have anything down)."""
+        goal = self.goal[s]
+        tp = int((active & goal).sum())
+        wrong = int((active != goal).sum())
+        return 1.0 if tp + wrong == 0 else 2 * tp / (2 * tp + wrong)
 
     def _score(self, k: int, end: int, steps: list
-               ) -> tuple[int, list[np.ndarray], set[int], set[int], bool]:
-        """A rollout's outcome: (onsets hit minus wrong onsets, fingertips after each step, the
-        fingers that touched a wrongly sounded key, those of them whose wrong onset was the key
-        they hold (it bounced: came up and went down again under the finger), whether the
-        window went perfectly)."""
+               ) -> tuple[float, list[np.ndarray], set[int], set[int], bool, bool]:
+        """A rollout's outcome: (onsets hit minus wrong onsets (with ``lookahead_timing``,
+        plus :data:`_STEP_WEIGHT` times the sum of the steps' per-step F1), fingertips after
+        each step, the fingers that touched a wrongly sounded key, those of them whose wrong
+        onset was the key they hold (it bounced: came up and went down again under the
+        finger), whether the window's onsets went perfectly, whether every step's keys matched
+        the goal)."""
         played = [(ps, pk) for step in steps for ps, pk, _ in step[0]]
         touched = {(ps, pk): fs for step in steps for ps, pk, fs in step[0]}
         tips = [step[1] for step in steps]
@@ -443,49 +489,69 @@ class ClosedLoopExpert:
         culprits = set().union(*(touched[w] for w in wrong)) if wrong else set()
         bouncers = {f for w in wrong for f in touched[w] if self.led[w[0], f] == w[1]}
         tips += [tips[-1]] * (LOOKAHEAD_STEPS - len(tips))
-        return hits - len(wrong), tips, culprits, bouncers, hits == len(goals) and not wrong
+        step_f1 = [step[3] for step in steps]
+        score = hits - len(wrong) + (_STEP_WEIGHT * sum(step_f1) if self.timing else 0.0)
+        self._last_active = [step[4] for step in steps]
+        return (score, tips, culprits, bouncers, hits == len(goals) and not wrong,
+                min(step_f1, default=1.0) >= 1.0)
 
     def _decide(self, k: int) -> None:
-        """Chooses corrections for the fingers that start pressing at steps k + 1 and k + 2."""
+        """Chooses corrections for the fingers that start pressing at steps k + 1 and k + 2.
+
+        With ``retarget.lookahead_timing`` the rollouts are scored on the per-step F1 as well
+        (below the onsets) and the timing corrections are offered too; a window whose onsets
+        all went well is then still corrected where its key states are off the goal.
+        """
         from pandora_data.piano import geometry
 
         g = geometry()
-        base, tips, culprits, bouncers, perfect = self._rollout(k, base=True)
-        if perfect:
+        base, tips, culprits, bouncers, perfect, steps_ok = self._rollout(k, base=True)
+        if perfect and (steps_ok or not self.timing):
             return
-        starting = set()
         todo = []
-        for ahead in range(1, _DECIDE_AHEAD + 1):
-            o = k + ahead
-            if o >= len(self.led):
-                break
-            fingers = np.nonzero(self.onsets[o])[0]
-            if not len(fingers):
-                continue
-            starting |= set(fingers.tolist())
-            span = slice(k, min(o + 2, len(self.led)))
-            err_y = tips[ahead][fingers, 1] - g.center[self.led[o, fingers], 1]
-            todo += self._candidates(k, o, fingers, span, err_y)
-            todo += self._release_holds(k, o, fingers)
-        todo += self._silence_wrong(k, culprits - starting, bouncers - starting)
-        # Greedy: the best single correction, then the others on top of it while they help.
-        best = base
+        if not perfect:
+            starting = set()
+            for ahead in range(1, _DECIDE_AHEAD + 1):
+                o = k + ahead
+                if o >= len(self.led):
+                    break
+                fingers = np.nonzero(self.onsets[o])[0]
+                if not len(fingers):
+                    continue
+                starting |= set(fingers.tolist())
+                span = slice(k, min(o + 2, len(self.led)))
+                err_y = tips[ahead][fingers, 1] - g.center[self.led[o, fingers], 1]
+                todo += self._candidates(k, o, fingers, span, err_y)
+                todo += self._release_holds(k, o, fingers)
+            todo += self._silence_wrong(k, culprits - starting, bouncers - starting)
+        if self.timing:
+            todo += self._timing(k, self._last_active)
+        self._greedy(k, todo, base)
+
+    def _greedy(self, k: int, todo: list, base: float) -> tuple[float, int]:
+        """The best single correction of ``todo`` by its rollout from k, then the others on top
+        of it while they help (``_LOOKAHEAD_ROUNDS``); returns (the best score, how many were
+        chosen)."""
+        best, chosen = base, 0
         for _ in range(_LOOKAHEAD_ROUNDS):
             best_fn = None
             for fn in todo:
-                saved = (self.mod_z.copy(), self.mod_y.copy(), self.nogate.copy())
+                saved = (self.mod_z.copy(), self.mod_y.copy(), self.nogate.copy(),
+                         self.back.copy())
                 fn()
                 self.tried += 1
                 score = self._rollout(k, bound=best)[0]
-                self.mod_z, self.mod_y, self.nogate = saved
+                self.mod_z, self.mod_y, self.nogate, self.back = saved
                 if score > best:
                     best, best_fn = score, fn
             if best_fn is None:
                 break
             best_fn()
             todo.remove(best_fn)
+            chosen += 1
             self.chosen += 1
             self._version += 1
+        return best, chosen
 
     def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
         """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""
@@ -506,6 +572,46 @@ class ClosedLoopExpert:
             self.nogate[span, fingers] = True
 
         return [deeper, aim, earlier, no_wait]
+
+    def _timing(self, k: int, active: list[np.ndarray]) -> list:
+        """Timing corrections (``retarget.lookahead_timing``) for steps k + 1 and k + 2, where
+        the base rollout's key states (``active``, after each step from k) are off the goal:
+        presses led before their goal onset whose key is already down come down one step later
+        (the finger plays the step before's approach), and per hand the keys its fingers let go
+        of while the goal still holds them, and which are up, are held one more step (the
+        finger plays its last press step again; a hold so extended can be extended again at
+        the next step)."""
+        out = []
+        n = len(self.led)
+        for ahead in range(1, min(_DECIDE_AHEAD + 1, len(active))):
+            o = k + ahead
+            if o >= n:
+                break
+            down = active[ahead]
+            later = [f for f in np.nonzero(self.onsets[o])[0]
+                     if down[self.led[o, f]] and not self.goal[o, self.led[o, f]]
+                     and not self.back[o, f]]
+            if later:
+                out.append(self._set_back(o, np.array(later), np.ones(len(later), np.int64)))
+            for h in range(2):
+                fingers, steps = [], []
+                for f in range(h * _FINGERS_PER_HAND, (h + 1) * _FINGERS_PER_HAND):
+                    if self.led[o, f] >= 0 or self.back[o, f]:
+                        continue
+                    src = o - 1 - self.back[o - 1, f]
+                    key = self.led[src, f]
+                    if key >= 0 and self.goal[o, key] and not down[key]:
+                        fingers.append(f)
+                        steps.append(o - src)
+                if fingers:
+                    out.append(self._set_back(o, np.array(fingers), np.array(steps)))
+        return out
+
+    def _set_back(self, o: int, fingers: np.ndarray, steps: np.ndarray):
+        def fn():
+            self.back[o, fingers] = steps
+
+        return fn
 
     def _silence_wrong(self, k: int, culprits: set[int], bouncers: set[int]) -> list:
         """Corrections, from step k, of the fingers that sounded a wrong key (``culprits``)

@@ -47,7 +47,7 @@ from pandora_data.errors import StageError
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.runner import StageContext, StageSpec
 
-VERSION = 3  # bump when the stage's output changes for the same inputs and options
+VERSION = 4  # bump when the stage's output changes for the same inputs and options
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")

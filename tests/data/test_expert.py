@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.robot.env import make_env
@@ -138,7 +139,7 @@ def test_reachable_bounds_the_rollout_score_from_what_is_already_played():
     """The bound counts goal onsets hit or still within the tolerance of a later step, minus the
     wrong onsets already sounded; it never falls below the score the full rollout reaches."""
     from pandora_data.metrics import ONSET_TOLERANCE_STEPS as tol
-    from pandora_data.robot.expert import LOOKAHEAD_STEPS, ClosedLoopExpert
+    from pandora_data.robot.expert import _STEP_WEIGHT, LOOKAHEAD_STEPS, ClosedLoopExpert
     from pandora_data.robot.ik import HandsIK
 
     ik = HandsIK()
@@ -147,28 +148,37 @@ def test_reachable_bounds_the_rollout_score_from_what_is_already_played():
     goal[2:6, 40] = 1.0  # onset at step 2
     goal[3:8, 50] = 1.0  # onset at step 3
     expert = ClosedLoopExpert(ik, np.zeros((n, 10, 3)), np.full((n, 10), -1), goal,
-                              np.zeros((n, ik.scene.model.nq)), None, RetargetConfig(),
-                              np.zeros((n, 45)))
+                              np.zeros((n, ik.scene.model.nq)), None,
+                              RetargetConfig(lookahead_timing=False), np.zeros((n, 45)))
     k = 0
     end = k + LOOKAHEAD_STEPS
     goals = expert._goal_window(k, end)
     assert goals == [(2, 40), (3, 50)]
 
     def steps(*played):  # one rollout step per entry: the (key, ...) it sounded
-        return [([(k + i, key, {1}) for key in keys], np.zeros((10, 3)), None)
-                for i, keys in enumerate(played)]
+        return [([(k + i, key, {1}) for key in keys], np.zeros((10, 3)), None, 0.5,
+                 np.zeros(88, dtype=bool)) for i, keys in enumerate(played)]
 
     # Nothing sounded yet after step 0: both onsets are still reachable.
-    assert expert._reachable(goals, steps(()), 0) == 2
+    assert expert._reachable(goals, steps(()), 0, end) == 2
     # Step 2 + tol has passed without key 40: that onset is lost for good.
     s = 2 + tol
-    assert expert._reachable(goals, steps(*[()] * (s + 1)), s) == 1
+    assert expert._reachable(goals, steps(*[()] * (s + 1)), s, end) == 1
     # Key 40 sounded in time keeps its onset; a key no goal asks for costs one.
     played = steps((), (), (40, 70))
-    assert expert._reachable(goals, played, 2) == 2 - 1
+    assert expert._reachable(goals, played, 2, end) == 2 - 1
     # The bound holds the final score: the same steps scored as a whole rollout.
     full = played + steps((), (), (), (50,), ())[3:]
-    assert expert._score(k, end, full)[0] <= expert._reachable(goals, played, 2)
+    assert expert._score(k, end, full)[0] <= expert._reachable(goals, played, 2, end)
+    # With the per-step F1 in the score (lookahead_timing, the default), the steps played count with their
+    # F1 (0.5 each here) and the later ones as perfect: still a bound of the final score.
+    timed = ClosedLoopExpert(ik, np.zeros((n, 10, 3)), np.full((n, 10), -1), goal,
+                             np.zeros((n, ik.scene.model.nq)), None,
+                             RetargetConfig(), np.zeros((n, 45)))
+    w = _STEP_WEIGHT
+    assert timed._reachable(goals, played, 2, end) == pytest.approx(1 + w * (3 * 0.5 + 2))
+    assert timed._score(k, end, full)[0] == pytest.approx(1 + w * 5 * 0.5)
+    assert timed._score(k, end, full)[0] <= timed._reachable(goals, played, 2, end)
 
 
 
@@ -196,11 +206,12 @@ def test_a_bounced_hold_is_offered_a_deeper_press_before_the_lift():
     bounce = k + tol + 1  # key 40 sounds again long after its goal onset: a wrong onset
 
     def steps(*played):
-        return [(fs, np.zeros((10, 3)), None) for fs in played]
+        return [(fs, np.zeros((10, 3)), None, 1.0, np.zeros(88, dtype=bool)) for fs in played]
 
-    expert = ClosedLoopExpert(*args, RetargetConfig(lookahead_hold_down=True), np.zeros((n, 45)))
+    cfg = RetargetConfig(lookahead_hold_down=True, lookahead_timing=False)
+    expert = ClosedLoopExpert(*args, cfg, np.zeros((n, 45)))
     window = steps([], [(bounce, 40, {1, 2})], [(bounce + 1, 70, {3})], [], [])
-    score, _, culprits, bouncers, perfect = expert._score(k, k + LOOKAHEAD_STEPS, window)
+    score, _, culprits, bouncers, perfect, _ = expert._score(k, k + LOOKAHEAD_STEPS, window)
     assert (score, culprits, bouncers, perfect) == (-2, {1, 2, 3}, {1}, False)
 
     hold_down, lift_off = expert._silence_wrong(k, culprits, bouncers)
@@ -281,6 +292,106 @@ def test_the_tracking_error_integral_runs_on_wrists_and_pressing_fingers_only():
                            np.zeros((n, 45)))
     off._observe(0, view, record=False)
     assert not off.state["joint_corr"].any()
+
+
+def _timed_expert(led, goal, **cfg):
+    from pandora_data.robot.expert import ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    ik = HandsIK()
+    n = len(led)
+    return ClosedLoopExpert(ik, np.zeros((n, 10, 3)), led, goal, np.zeros((n, ik.scene.model.nq)),
+                            _NoContacts(), RetargetConfig(lookahead_timing=True, **cfg),
+                            np.zeros((n, 45)))
+
+
+def test_timing_offers_a_later_press_and_a_longer_hold_where_the_keys_are_off_the_goal():
+    """Where the base rollout shows a key down before its goal onset (the press led a step
+    early), the finger plays the step before's plan (back 1); where a key the goal still holds
+    is up because the plan let go, the finger plays its last press step again, and once more
+    at the next decision (back 2). Keys already where the goal wants them get nothing."""
+    n = 16
+    led = np.full((n, 10), -1)
+    goal = np.zeros((n, 89), dtype=np.float32)
+    led[5:10, 1] = 40  # right index: press led from step 5, goal onset at step 6
+    goal[6:10, 40] = 1.0
+    led[0:4, 2] = 42  # right middle lets go at step 4; the goal holds key 42 to step 7
+    goal[0:7, 42] = 1.0
+    led[0:3, 6] = 20  # left index lets go with the goal at step 3
+    goal[0:3, 20] = 1.0
+    expert = _timed_expert(led, goal)
+    k = 3
+    active = [np.zeros(88, dtype=bool) for _ in range(5)]  # after steps 3, 4, ...
+    active[2][40] = True  # key 40 down at step 5, a step before its goal onset
+    fns = expert._timing(k, active)
+    assert len(fns) == 2
+    for fn in fns:
+        fn()
+    want = np.zeros((n, 10), dtype=np.int64)
+    want[4, 2] = 1  # the middle finger holds at step 4
+    want[5, 1] = 1  # the index comes down one step later
+    np.testing.assert_array_equal(expert.back, want)
+    # Next decision: the hold is offered again, from the same press step (two back).
+    (again,) = expert._timing(4, active[1:])
+    again()
+    assert expert.back[5, 2] == 2
+    # Keys where the goal wants them: key 40 not yet down, key 42 still down.
+    fresh = _timed_expert(led, goal)
+    quiet = [np.zeros(88, dtype=bool) for _ in range(5)]
+    quiet[1][42] = True
+    assert fresh._timing(k, quiet) == []
+    # The rollouts' score: one onset outweighs every step's F1 of a window.
+    from pandora_data.robot.expert import _STEP_WEIGHT, LOOKAHEAD_STEPS
+
+    assert _STEP_WEIGHT * LOOKAHEAD_STEPS < 1.0
+
+
+def test_a_finger_playing_another_steps_plan_is_solved_for_it_and_not_servoed_back():
+    """back[k, f] = b: step k's online IK aims finger f at step k - b's target with that step's
+    clear flag, and its tracking error against step k's plan neither feeds the next command
+    nor the learnt feed-forward."""
+    from pandora_data.piano import geometry
+    from pandora_data.robot.expert import ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    ik = HandsIK()
+    n = 4
+    g = geometry()
+    keys = np.array([44, 46, 48, 49, 51, 27, 25, 24, 22, 20])
+    press = g.press_points()
+    targets = np.zeros((n, 10, 3))
+    for f, key in enumerate(keys):
+        targets[:, f] = press[int(f % 5 == 0)][key]
+    targets[:, :, 2] = g.top_z[keys] + 0.02  # every finger hovers ...
+    targets[1, 2, 2] = g.top_z[keys[2]] - 0.01  # ... but the right middle presses at step 1
+    clear = np.ones((n, 10), dtype=bool)
+    clear[1, 2] = False
+    led = np.full((n, 10), -1)
+    led[1, 2] = keys[2]
+    q_plan = np.zeros((n, ik.scene.model.nq))
+    cfg = RetargetConfig(joint_kp=0.3)
+    expert = ClosedLoopExpert(ik, targets, led, np.zeros((n, 89), np.float32), q_plan,
+                              _NoContacts(), cfg, np.zeros((n, 45)), clear=clear)
+    back = np.zeros(10, dtype=np.int64)
+    back[2] = 1
+    zero = np.zeros(10)
+    held = expert._resolve(2, zero, zero, back)
+    # The same as an expert whose step-2 plan is step 1's for that finger.
+    t2, c2 = targets.copy(), clear.copy()
+    t2[2, 2], c2[2, 2] = targets[1, 2], clear[1, 2]
+    same = ClosedLoopExpert(ik, t2, led, np.zeros((n, 89), np.float32), q_plan, _NoContacts(),
+                            cfg, np.zeros((n, 45)), clear=c2)
+    np.testing.assert_allclose(held, same._resolve(2, zero, zero), atol=1e-12)
+    assert not np.allclose(held, expert._resolve(2, zero, zero))
+    # Its servo error is not fed back, the other fingers' is.
+    names = [name for hand in ik.scene.actuator_names for name in hand]
+    middle = np.array([name.startswith("rh_") and "_A_MF" in name.split("/")[-1]
+                       for name in names])
+    expert.back[2, 2] = 1
+    expert._observe(2, _FixedView(expert.want[2] - 0.01), record=True)
+    assert not expert.state["joint_corr"][middle].any()
+    assert not expert.tracking_error[2, middle].any()
+    assert expert.state["joint_corr"][(expert.actuator_finger >= 0) & ~middle].all()
 
 
 def test_a_rollout_predicts_the_episode_exactly_where_the_plan_saturates(tmp_path):

@@ -366,7 +366,7 @@ def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
     options = {"retarget.correction_passes": 0, "retarget.held_plan": False}
     actions, report = _retarget(tmp_path / "pruned", src, options)
     first = report["passes"][0]
-    monkeypatch.setattr(ClosedLoopExpert, "_reachable", lambda self, goals, steps, s: 10**9)
+    monkeypatch.setattr(ClosedLoopExpert, "_reachable", lambda self, goals, steps, s, end: 10**9)
     full_actions, report = _retarget(tmp_path / "full", src, options)
     full = report["passes"][0]
     assert full["rollouts_pruned"] == 0 and first["rollouts_pruned"] > 0
