@@ -11,9 +11,13 @@ DEMO_RUN := runs/demo
 # x0 ("sample") prediction, which learns the residual far faster than epsilon prediction on such
 # schedules (README, "What to expect").
 DEMO_TRAIN := --epochs 80 --batch-size 32 --down-dims 64,128,256 --lr 1e-3
+# Reward fine-tuning of the demo policy, after `make demo` (`make finetune`: the composite reward
+# without and with the local oracle, and the HTTP LLM oracle where PANDORA_LLM_BASE_URL is set).
+# It is not part of the demo, which must stay under 10 minutes on 2 cores (README, "What to
+# expect"); the demo's build runs its two songs side by side (`--jobs 2`).
 FINETUNE := --iterations 2 --rollouts-per-iter 2
 
-.PHONY: setup setup-test demo test lint bench clean interop interop-check _interop
+.PHONY: setup setup-test demo finetune test lint bench clean interop interop-check _interop
 
 setup:
 	@scripts/setup.sh dev
@@ -22,12 +26,16 @@ setup-test:
 	@scripts/setup.sh dev,depth,scale
 
 demo: setup
-	$(VENV)/pandora-data build manifests/demo.toml --workdir $(DEMO_WORK) --out $(DEMO_SHARDS)
+	$(VENV)/pandora-data build manifests/demo.toml --workdir $(DEMO_WORK) --out $(DEMO_SHARDS) --jobs 2
 	$(VENV)/pandora-data validate $(DEMO_SHARDS)
 	$(VENV)/pandora-data info $(DEMO_SHARDS)
 	@if [ -f $(DEMO_RUN)/train_state.pt ]; then echo "demo: $(DEMO_RUN) already trained (make clean to retrain)"; \
 	else $(VENV)/pandora train --dataset $(DEMO_SHARDS) --out $(DEMO_RUN) $(DEMO_TRAIN); fi
 	$(VENV)/pandora eval --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS)
+	@echo "demo: reward fine-tuning: make finetune (README, \"What to expect\")"
+	@echo "demo: the evaluation ($(DEMO_RUN)/eval/eval.md)"; cat $(DEMO_RUN)/eval/eval.md
+
+finetune: setup
 	$(VENV)/pandora finetune --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS) --out $(DEMO_RUN)-ft-none --oracle none $(FINETUNE)
 	$(VENV)/pandora finetune --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS) --out $(DEMO_RUN)-ft-local --oracle local $(FINETUNE)
 	@if [ -n "$$PANDORA_LLM_BASE_URL" ]; then $(VENV)/pandora finetune --checkpoint $(DEMO_RUN) --dataset $(DEMO_SHARDS) --out $(DEMO_RUN)-ft-http --oracle http $(FINETUNE); \
