@@ -525,11 +525,10 @@ class ClosedLoopExpert:
             todo += self._timing(k, self._last_active)
         self._greedy(k, todo, base)
 
-    def _greedy(self, k: int, todo: list, base: float) -> tuple[float, int]:
-        """The best single correction of ``todo`` by its rollout from k, then the others on top
-        of it while they help (``_LOOKAHEAD_ROUNDS``); returns (the best score, how many were
-        chosen)."""
-        best, chosen = base, 0
+    def _greedy(self, k: int, todo: list, base: float) -> None:
+        """Chooses the best single correction of ``todo`` by its rollout from k (over the base
+        score ``base``), then the others on top of it while they help (``_LOOKAHEAD_ROUNDS``)."""
+        best = base
         for _ in range(_LOOKAHEAD_ROUNDS):
             best_fn = None
             for fn in todo:
@@ -545,10 +544,8 @@ class ClosedLoopExpert:
                 break
             best_fn()
             todo.remove(best_fn)
-            chosen += 1
             self.chosen += 1
             self._version += 1
-        return best, chosen
 
     def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
         """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""
