@@ -140,10 +140,8 @@ def _local(lane: _Lane, policy: DiffusionPolicy, t: int) -> dict[str, np.ndarray
     indexed as in training: past the episode's end the last step repeats), or None."""
     if not policy.local_dim:
         return None
-    h = policy.config.horizons
-    start = t - h.n_obs + 1
-    return {NOMINAL: np.stack([lane.actions.nominal_at(max(i, 0))
-                               for i in range(start, start + h.n_pred)])}
+    nominal = lane.actions.nominal
+    return {NOMINAL: nominal[policy.config.horizons.pred_index(t, len(nominal))]}
 
 
 def _sample_chunks(lanes: list[_Lane], policy: DiffusionPolicy, ddim_steps: int | None,

@@ -290,9 +290,10 @@ class ClosedLoopExpert:
         error = self.want[k] - lengths
         # A finger playing another step's plan (``back``) is not tracking this step's: its
         # error neither corrects the next command nor teaches the feed-forward.
-        swapped = self.actuator_finger >= 0
-        swapped[swapped] = self.back[k][self.actuator_finger[swapped]] > 0
-        error[swapped] = 0.0
+        if self.back[k].any():
+            swapped = self.actuator_finger >= 0
+            swapped[swapped] = self.back[k][self.actuator_finger[swapped]] > 0
+            error[swapped] = 0.0
         if record:
             self.tracking_error[k] = error
         n = len(self.goal)
