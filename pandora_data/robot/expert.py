@@ -176,15 +176,16 @@ class ClosedLoopExpert:
                 self.back = given[3].astype(np.int64)
         # Steps at which the lookahead decides (None: every step).
         self.decide_at = decide_at
-        # The last base rollout (its step, the corrections' version, per-step outcomes) and the
-        # physics at its end, for the next step's base rollout to continue (see _rollout).
+        # The last played window (its step, the corrections' version, per-step outcomes with
+        # the physics state after each), for the next step's base rollout to continue.
         self._window = None
-        self._shadow = None
         self._version = 0
         self.reused = 0
         self.tried = 0  # candidate rollouts
         self.rollout_steps = [0, 0]  # physics steps of the base and of the candidate rollouts
         self.pruned = 0  # candidate rollouts stopped once they could not beat the best
+        self.skipped = 0  # candidates that change no step of their window (not played)
+        self._steps: list | None = None  # the last completed rollout's steps
         self.lookahead = cfg.lookahead
         self.release = cfg.lookahead_release
         self.hold_down = cfg.lookahead_hold_down
@@ -200,10 +201,6 @@ class ClosedLoopExpert:
 
             self.view = MjView(env)
             self.sim = MjView(env, copy=True) if self.lookahead else None
-            if self.sim is not None:
-                import mujoco
-
-                self._shadow = mujoco.MjData(self.sim.model)
         if self.sim is not None and k + 1 < len(self.led):
             if self.decide_at is None or self.decide_at[k]:
                 self._decide(k)
@@ -350,22 +347,26 @@ class ClosedLoopExpert:
                 deep[f] = _ONLINE_DEEPER_M
         st["lift"], st["shift"], st["deep"] = lift, shift, deep
 
-    def _rollout(self, k: int, base: bool = False,
-                 bound: int | None = None
-                 ) -> tuple[int, list[np.ndarray], set[int], set[int], bool]:
+    def _rollout(self, k: int, base: bool = False, bound: float | None = None,
+                 ref: list | None = None, start: int | None = None
+                 ) -> tuple[float, list[np.ndarray], set[int], set[int], bool, bool]:
         """Plays steps k.. on the physics copy.
 
         With ``base`` (the uncorrected rollout of each step), the window is kept, and the next
         step's base rollout reuses it where nothing changed in between: the physics is
         deterministic (the copy steps exactly as the environment does), so when the real step
-        k went as its rollout predicted and no correction was chosen, the rollout from k + 1
-        equals that window's last steps plus one more step.
+        k went as its rollout predicted (the base rollout's, or that of the correction chosen
+        at k), the rollout from k + 1 equals that window's last steps plus one more step.
 
         With ``bound`` (a candidate's rollout, which is kept only if it scores above the best so
         far), the rollout stops as soon as its score can no longer exceed ``bound``: a sounded
         key stays sounded and a goal onset whose tolerance has passed stays missed, so the
         onsets still reachable minus the wrong ones already sounded bound the final score. Its
         returned score is then that bound (at most ``bound``), which changes no choice.
+
+        With ``ref`` (the steps of a rollout from k whose corrections equal this one's before
+        step ``start``), steps k .. start - 1 are taken from it and the physics and controller
+        resume from its state after step start - 1: those steps would play the same.
 
         Returns:
             (onsets hit minus wrong onsets, or the bound it stopped at; fingertips after each
@@ -382,7 +383,10 @@ class ClosedLoopExpert:
         saved = copy.deepcopy(self.state)
         resolves = self.resolves
         steps = self._reuse(k) if base else None
-        if steps is None:
+        if steps is None and ref is not None and start is not None and start > k:
+            steps = ref[:start - k]
+            self._resume(steps[-1][2])
+        elif steps is None:
             sim.load()
             steps = []
         for s in range(k + len(steps), end):
@@ -394,7 +398,8 @@ class ClosedLoopExpert:
             new = np.nonzero(after & ~before)[0]
             touches = self.cmap.touches(sim) if len(new) else []
             played = [(s, int(key), {f for kk, f in touches if kk == key}) for key in new]
-            snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state))
+            snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state),
+                    sim.state())
             steps.append((played, sim.tips(), snap, self._step_f1(s, after), after))
             if bound is not None and s + 1 < end:
                 reachable = self._reachable(goals, steps, s, end)
@@ -404,32 +409,42 @@ class ClosedLoopExpert:
                     self.pruned += 1
                     return reachable, [], set(), set(), False, False
         if base:
-            import mujoco
-
-            mujoco.mj_copyData(self._shadow, sim.model, sim.data)
             self._window = (k, self._version, steps)
         self.state = saved
         self.resolves = resolves
+        self._steps = steps
         return self._score(k, end, steps)
 
+    def _resume(self, snap: tuple) -> None:
+        """Puts the physics copy and the controller in a rollout step's recorded state."""
+        import copy
+
+        self.sim.restore(snap[3])
+        self.state = copy.deepcopy(snap[2])
+
+    def _first_change(self, saved: tuple[np.ndarray, ...], k: int, end: int) -> int | None:
+        """The first step in k .. end - 1 whose corrections differ from ``saved`` (None: none)."""
+        now = (self.mod_z, self.mod_y, self.nogate, self.back)
+        rows = np.zeros(end - k, dtype=bool)
+        for a, b in zip(now, saved, strict=True):
+            rows |= (a[k:end] != b[k:end]).any(axis=1)
+        hit = np.flatnonzero(rows)
+        return int(k + hit[0]) if len(hit) else None
+
     def _reuse(self, k: int) -> list | None:
-        """The last base window's steps from k on, with the copy at its end, if still valid."""
+        """The last window's steps from k on (the base rollout of step k - 1, or its chosen
+        correction's), with the copy at its end, if still valid."""
         if self._window is None:
             return None
         start, version, steps = self._window
         if start != k - 1 or version != self._version or len(steps) < 2:
             return None
-        qpos, qvel, state = steps[0][2]
+        qpos, qvel, state = steps[0][2][:3]
         data = self.view.data
         if not (np.array_equal(qpos, data.qpos) and np.array_equal(qvel, data.qvel)
                 and _same_state(state, self.state)):
             return None
-        import copy
-
-        import mujoco
-
-        mujoco.mj_copyData(self.sim.data, self.sim.model, self._shadow)
-        self.state = copy.deepcopy(steps[-1][2][2])
+        self._resume(steps[-1][2])
         self.reused += 1
         return steps[1:]
 
@@ -530,6 +545,11 @@ class ClosedLoopExpert:
         """Chooses the best single correction of ``todo`` by its rollout from k (over the base
         score ``base``), then the others on top of it while they help (``_LOOKAHEAD_ROUNDS``)."""
         best = base
+        # The best rollout so far: a candidate replays only from the first step it changes.
+        # One that changes no step of the window would replay the best exactly and cannot beat
+        # it, so it is not played at all.
+        ref = self._steps
+        end = min(k + LOOKAHEAD_STEPS, len(self.goal))
         for _ in range(_LOOKAHEAD_ROUNDS):
             best_fn = None
             for fn in todo:
@@ -537,16 +557,25 @@ class ClosedLoopExpert:
                          self.back.copy())
                 fn()
                 self.tried += 1
-                score = self._rollout(k, bound=best)[0]
+                start = self._first_change(saved, k, end)
+                if start is not None:
+                    self._steps = None
+                    score = self._rollout(k, bound=best, ref=ref, start=start)[0]
+                    if score > best:
+                        best, best_fn, best_steps = score, fn, self._steps
+                else:
+                    self.skipped += 1
                 self.mod_z, self.mod_y, self.nogate, self.back = saved
-                if score > best:
-                    best, best_fn = score, fn
             if best_fn is None:
                 break
             best_fn()
+            ref = best_steps
             todo.remove(best_fn)
             self.chosen += 1
             self._version += 1
+            # The step is played with these corrections: the next step's base rollout continues
+            # this one, as it would the base rollout's.
+            self._window = (k, self._version, ref)
 
     def _candidates(self, k: int, o: int, fingers: np.ndarray, span: slice, err_y: np.ndarray):
         """Corrections of ``fingers``, whose presses start at step o (> k), as closures."""

@@ -408,7 +408,7 @@ def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: di
                     "gated": expert.gated, "lookahead_corrections": expert.chosen,
                     "rollouts_reused": expert.reused, "candidate_rollouts": expert.tried,
                     "rollout_steps": list(expert.rollout_steps),
-                    "rollouts_pruned": expert.pruned,
+                    "rollouts_pruned": expert.pruned, "candidates_unplayed": expert.skipped,
                     "seconds": round(time.perf_counter() - t0, 2)})
     log(f"retarget pass {len(history) - 1} ({plan.name} plan): onset F1 {m['onset_f1']:.3f}, "
         f"F1 {m['f1']:.3f}, coverage {m['coverage']:.3f}, missed {m['onsets_missed']}, "

@@ -19,6 +19,8 @@ import numpy as np
 from pandora_data.schema import HAND_ACTIONS
 
 HAND_ACTUATORS = 2 * HAND_ACTIONS  # both hands' actuators; the 45th action is the sustain pedal
+# Everything a step reads back: with it a copy resumes bit for bit (the warm start included).
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 class MjView:
@@ -50,6 +52,20 @@ class MjView:
     def load(self) -> None:
         """Copies the environment's current state into this view's data (copies only)."""
         mujoco.mj_copyData(self.data, self.model, self._src)
+
+    def state(self) -> np.ndarray:
+        """This view's full integration state (MuJoCo's ``mjSTATE_INTEGRATION``: time, qpos,
+        qvel, act, the solver's warm start, controls, ...), a flat array."""
+        out = np.empty(mujoco.mj_stateSize(self.model, _STATE))
+        mujoco.mj_getState(self.model, self.data, out, _STATE)
+        return out
+
+    def restore(self, state: np.ndarray) -> None:
+        """Sets this view's data (copies only) to a :meth:`state`; it then steps exactly as the
+        data the state was taken from. ``mj_step1`` recomputes what :meth:`step` leaves computed
+        (positions, contacts, actuator lengths) from the state."""
+        mujoco.mj_setState(self.model, self.data, state, _STATE)
+        mujoco.mj_step1(self.model, self.data)
 
     def step(self, action: np.ndarray) -> None:
         """One control step of ``action`` (45,) on this view's data (copies only)."""

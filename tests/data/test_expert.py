@@ -423,3 +423,67 @@ def test_a_rollout_predicts_the_episode_exactly_where_the_plan_saturates(tmp_pat
     # Each step went as the rollout before it predicted, so every window was continued.
     assert expert.reused == n - 2
     assert expert.rollout_steps[1] == 0
+
+
+def test_a_candidate_resumed_from_the_best_rollout_plays_as_a_whole_one(tmp_path):
+    """A candidate whose corrections first differ at step ``start`` takes the best rollout's
+    steps before it and resumes its physics and controller state there: its steps and score
+    equal those of the same candidate rolled out from k. One that changes no step of the window
+    is not rolled out (it would replay the best and cannot beat it)."""
+    from pandora_data.robot.action import qpos_to_action
+    from pandora_data.robot.expert import LOOKAHEAD_STEPS, ClosedLoopExpert
+    from pandora_data.robot.ik import HandsIK
+
+    midi = write_one_note_midi(tmp_path / "one.mid", seconds=1.0)
+    env = make_env(midi)
+    n = len(env.task._notes)
+    ik = HandsIK()
+    scene = ik.scene
+    q_plan = np.zeros((n, scene.model.nq))
+    curl = [scene.joint_qpos(j) for j in scene.joint_names[0]
+            if j.endswith(("FFJ3", "MFJ3", "RFJ3"))]
+    q_plan[:, curl] = np.minimum(np.arange(n) / 8.0, 1.0)[:, None] * 1.5  # fingers dig in
+    targets = np.zeros((n, 10, 3))
+    for t in range(n):
+        ik.reset(q_plan[t])
+        targets[t] = ik.fingertips()
+    act = qpos_to_action(q_plan)
+    led = np.full((n, 10), -1)
+    goal = np.zeros((n, 89), dtype=np.float32)
+    goal[:, 39] = 1.0
+    expert = ClosedLoopExpert(ik, targets, led, goal, q_plan, ContactMap(env), RetargetConfig(),
+                              act)
+    env.reset()
+    k = 7
+    for t in range(k):
+        env.step(expert.act(t, act[t], env))
+        expert.observe(t, env)
+    end = k + LOOKAHEAD_STEPS
+    expert._rollout(k)
+    ref = expert._steps
+    saved = tuple(a.copy() for a in expert.corrections)
+    expert.mod_z[k + 2:end, 1:4] -= 0.01  # press deeper from step k + 2
+    start = expert._first_change(saved, k, end)
+    assert start == k + 2
+    whole = expert._rollout(k)
+    whole_steps = expert._steps
+    steps_before = list(expert.rollout_steps)
+    resumed = expert._rollout(k, ref=ref, start=start)
+    assert expert.rollout_steps[1] - steps_before[1] == end - start  # only the changed steps
+    assert resumed[0] == whole[0]
+    for a, b in zip(whole_steps, expert._steps, strict=True):
+        assert a[0] == b[0]  # the onsets sounded
+        assert np.array_equal(a[1], b[1])  # fingertips
+        assert np.array_equal(a[4], b[4])  # key states
+        assert np.array_equal(a[2][3], b[2][3])  # the physics state
+    # The correction changed the physics after its first step (the test is not vacuous).
+    assert not np.array_equal(ref[-1][1], whole_steps[-1][1])
+
+    expert.mod_z[:] = saved[0]
+    played = list(expert.rollout_steps)
+
+    def beyond():
+        expert.mod_z[end:, 1] -= 0.01
+
+    expert._greedy(k, [beyond], whole[0])
+    assert expert.skipped == 1 and expert.rollout_steps == played

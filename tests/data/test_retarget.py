@@ -374,6 +374,33 @@ def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
     np.testing.assert_array_equal(actions, full_actions)
 
 
+def test_candidates_resumed_from_the_best_rollout_change_no_choice(tmp_path, monkeypatch):
+    """Replaying a candidate only from the first step it changes (and not at all when it changes
+    none) is exact: the pass applies the same actions as with every candidate rolled out from
+    the decision step, for fewer physics steps."""
+    from pandora_data.robot.expert import ClosedLoopExpert
+
+    src = tmp_path / "chords.mid"
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    for i, chord in enumerate(((60, 64, 67), (62, 65, 69), (64, 67, 71), (60, 65, 69))):
+        for p in chord:
+            inst.notes.append(pretty_midi.Note(80, p, 0.5 + 0.3 * i, 0.75 + 0.3 * i))
+    pm.instruments.append(inst)
+    pm.write(str(src))
+
+    options = {"retarget.correction_passes": 0, "retarget.held_plan": False}
+    actions, report = _retarget(tmp_path / "resumed", src, options)
+    resumed = report["passes"][0]
+    monkeypatch.setattr(ClosedLoopExpert, "_first_change", lambda self, saved, k, end: k)
+    whole_actions, report = _retarget(tmp_path / "whole", src, options)
+    whole = report["passes"][0]
+    assert resumed["candidate_rollouts"] == whole["candidate_rollouts"]
+    assert resumed["rollout_steps"][1] < whole["rollout_steps"][1]
+    assert resumed["lookahead_corrections"] == whole["lookahead_corrections"] > 0
+    np.testing.assert_array_equal(actions, whole_actions)
+
+
 def test_a_pass_that_cannot_be_kept_stops_early_and_changes_no_result(tmp_path, monkeypatch):
     """The held plan's first pass stops once its onset F1 cannot come within the tie of the
     configured plan's; the kept pass and its actions are those of a run with every pass played
