@@ -349,19 +349,24 @@ def _retarget(work: Path, src: Path, options: dict) -> tuple[np.ndarray, dict]:
     return ep["action"], report
 
 
-def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
-    """Stopping a candidate's rollout once it cannot beat the best is exact: the pass applies the
-    same actions as with every rollout played to its end."""
-    from pandora_data.robot.expert import ClosedLoopExpert
-
-    src = tmp_path / "chords.mid"
+def _four_chords(path: Path) -> Path:
+    """A MIDI of four three-note chords, 0.3 s apart: presses enough for the lookahead to act."""
     pm = pretty_midi.PrettyMIDI()
     inst = pretty_midi.Instrument(0)
     for i, chord in enumerate(((60, 64, 67), (62, 65, 69), (64, 67, 71), (60, 65, 69))):
         for p in chord:
             inst.notes.append(pretty_midi.Note(80, p, 0.5 + 0.3 * i, 0.75 + 0.3 * i))
     pm.instruments.append(inst)
-    pm.write(str(src))
+    pm.write(str(path))
+    return path
+
+
+def test_pruned_lookahead_rollouts_change_no_choice(tmp_path, monkeypatch):
+    """Stopping a candidate's rollout once it cannot beat the best is exact: the pass applies the
+    same actions as with every rollout played to its end."""
+    from pandora_data.robot.expert import ClosedLoopExpert
+
+    src = _four_chords(tmp_path / "chords.mid")
 
     options = {"retarget.correction_passes": 0, "retarget.held_plan": False}
     actions, report = _retarget(tmp_path / "pruned", src, options)
@@ -380,14 +385,7 @@ def test_candidates_resumed_from_the_best_rollout_change_no_choice(tmp_path, mon
     the decision step, for fewer physics steps."""
     from pandora_data.robot.expert import ClosedLoopExpert
 
-    src = tmp_path / "chords.mid"
-    pm = pretty_midi.PrettyMIDI()
-    inst = pretty_midi.Instrument(0)
-    for i, chord in enumerate(((60, 64, 67), (62, 65, 69), (64, 67, 71), (60, 65, 69))):
-        for p in chord:
-            inst.notes.append(pretty_midi.Note(80, p, 0.5 + 0.3 * i, 0.75 + 0.3 * i))
-    pm.instruments.append(inst)
-    pm.write(str(src))
+    src = _four_chords(tmp_path / "chords.mid")
 
     options = {"retarget.correction_passes": 0, "retarget.held_plan": False}
     actions, report = _retarget(tmp_path / "resumed", src, options)
