@@ -190,7 +190,6 @@ class ClosedLoopExpert:
         self.release = cfg.lookahead_release
         self.hold_down = cfg.lookahead_hold_down
         self.timing = cfg.lookahead_timing
-        self._last_active: list[np.ndarray] = []  # the last scored rollout's key states
         self.view = self.sim = None  # MjViews of the episode's physics, made at its first step
         self.onsets = press_starts(led)
         self.goal_onsets = self.goal & ~step_before(self.goal, fill=False)
@@ -376,10 +375,12 @@ class ClosedLoopExpert:
         import copy
 
         sim = self.sim
-        end = min(k + LOOKAHEAD_STEPS, len(self.goal))
+        end = self._window_end(k)
         goals = self._goal_window(k, end)
-        if bound is not None and self._best_possible(k, end, goals) <= bound:
-            return self._best_possible(k, end, goals), [], set(), set(), False, False
+        if bound is not None:
+            best = self._best_possible(k, end, goals)
+            if best <= bound:
+                return best, [], set(), set(), False, False
         saved = copy.deepcopy(self.state)
         resolves = self.resolves
         steps = self._reuse(k) if base else None
@@ -448,6 +449,10 @@ class ClosedLoopExpert:
         self.reused += 1
         return steps[1:]
 
+    def _window_end(self, k: int) -> int:
+        """The step a rollout from k stops before."""
+        return min(k + LOOKAHEAD_STEPS, len(self.goal))
+
     def _goal_window(self, k: int, end: int) -> list[tuple[int, int]]:
         """(step, key) of the goal onsets a rollout from k to ``end`` is scored on."""
         tol = ONSET_TOLERANCE_STEPS
@@ -504,7 +509,6 @@ class ClosedLoopExpert:
         tips += [tips[-1]] * (LOOKAHEAD_STEPS - len(tips))
         step_f1 = [step[3] for step in steps]
         score = hits - len(wrong) + (_STEP_WEIGHT * sum(step_f1) if self.timing else 0.0)
-        self._last_active = [step[4] for step in steps]
         return (score, tips, culprits, bouncers, hits == len(goals) and not wrong,
                 min(step_f1, default=1.0) >= 1.0)
 
@@ -538,7 +542,7 @@ class ClosedLoopExpert:
                 todo += self._release_holds(k, o, fingers)
             todo += self._silence_wrong(k, culprits - starting, bouncers - starting)
         if self.timing:
-            todo += self._timing(k, self._last_active)
+            todo += self._timing(k, [step[4] for step in self._steps])  # the base's key states
         self._greedy(k, todo, base)
 
     def _greedy(self, k: int, todo: list, base: float) -> None:
@@ -549,7 +553,7 @@ class ClosedLoopExpert:
         # One that changes no step of the window would replay the best exactly and cannot beat
         # it, so it is not played at all.
         ref = self._steps
-        end = min(k + LOOKAHEAD_STEPS, len(self.goal))
+        end = self._window_end(k)
         for _ in range(_LOOKAHEAD_ROUNDS):
             best_fn = None
             for fn in todo:
@@ -559,7 +563,6 @@ class ClosedLoopExpert:
                 self.tried += 1
                 start = self._first_change(saved, k, end)
                 if start is not None:
-                    self._steps = None
                     score = self._rollout(k, bound=best, ref=ref, start=start)[0]
                     if score > best:
                         best, best_fn, best_steps = score, fn, self._steps
