@@ -49,6 +49,16 @@ class RetargetConfig:
             per-step F1 0.737 with today's schedule, 0.889 held; nocturne loses onsets held.
         held_hold_steps, held_lead_depth_m, held_jump_m: that plan's hold (steps), led depth (m)
             and leap distance (m; ``jump_m``).
+        splice_plans: with ``held_plan``, also play a plan spliced from the two: the held
+            plan, letting go of a hold as the configured plan does only where the configured
+            plan's first pass played that hand's next onsets better
+            (:func:`~pandora_data.robot.plan.holds_to_cut`); the held plan's pass is then played
+            to its end. Kept pass, per-step F1 / onset F1 / coverage off -> on (2026-12-21):
+            v10 0.703 / 0.953 / 0.647 -> 0.801 / 0.951 / 0.739, t13 0.653 / 0.901 / 0.529 ->
+            0.731 / 0.912 / 0.636 (the spliced plan wins both), twinkle and nocturne unchanged
+            (nocturne's spliced pass cannot reach the configured plan's onsets and stops). With
+            ``held_jump_m`` 1 (no hold cut for leaps) v10 kept its held plan at 0.822 / 0.936
+            and nocturne's held pass fell to 0.598 onset F1.
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
@@ -136,6 +146,7 @@ class RetargetConfig:
     held_hold_steps: int = 1
     held_lead_depth_m: float | None = -0.005
     held_jump_m: float = 0.12
+    splice_plans: bool = True
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6

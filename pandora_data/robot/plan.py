@@ -289,6 +289,53 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
     return out
 
 
+def holds_to_cut(held: np.ndarray, configured: np.ndarray, goal_onsets: np.ndarray,
+                 hits: list[np.ndarray], wrong: list[np.ndarray], lead: int) -> np.ndarray:
+    """The holds of the held plan to let go of as the configured plan does, judged by the two
+    plans' first passes.
+
+    The two plans differ where the configured one lets go of a key earlier (a hold cut for a
+    leap, a release ahead of the goal's). Each such run of a finger's steps is judged on the
+    window from its first step to its hand's next onset (plus the lead and the onset
+    tolerance): where the configured plan's pass played more of that hand's goal onsets there,
+    net of the wrong onsets sounded in the window, the run is cut; where the held pass did as
+    well, the hold is kept (it is what holds the notes).
+
+    Args:
+        held, configured: (T, 10) the two plans' led press schedules (-1 none).
+        goal_onsets: (T, 88) bool, the goal roll's onsets.
+        hits: per plan (held, configured), (T, 88) bool: the goal onsets its pass hit.
+        wrong: per plan, (T, 88) bool: the wrong key-down onsets its pass sounded.
+        lead: the plans' ``lead_steps``.
+
+    Returns:
+        (T, 10) bool, the held plan's steps to let go of.
+    """
+    n = len(held)
+    cut = np.zeros(held.shape, dtype=bool)
+    starts = press_starts(held)
+    tol = ONSET_TOLERANCE_STEPS
+    extra = (held >= 0) & (configured < 0)
+    for f in range(held.shape[1]):
+        hand = slice(f - f % schema.FINGERS_PER_HAND,
+                     f - f % schema.FINGERS_PER_HAND + schema.FINGERS_PER_HAND)
+        d = np.diff(np.r_[0, extra[:, f].astype(np.int8), 0])
+        for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True):
+            nxt = np.flatnonzero(starts[a:, hand].any(axis=1))
+            stop = a + int(nxt[0]) if len(nxt) and nxt[0] <= b - a + _MAX_RELEASE_STEPS else b
+            window = slice(a, min(stop + lead + tol + 1, n))
+            keys = np.zeros(goal_onsets.shape[1], dtype=bool)
+            for plan in (held, configured):
+                pressed = plan[window, hand]
+                keys[pressed[pressed >= 0]] = True
+            mine = goal_onsets[window] & keys
+            held_score, conf_score = ((h[window] & mine).sum() - w[window].sum()
+                                      for h, w in zip(hits, wrong, strict=True))
+            if conf_score > held_score:
+                cut[a:b, f] = True
+    return cut
+
+
 def ik_masks(led: np.ndarray, guided: np.ndarray, cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
     """(clear, weights) of the expert IK: which fingers stay above the keys, and their weights.
 

@@ -14,6 +14,7 @@ The retarget stage (:mod:`pandora_data.stages.retarget`) runs these in order:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -170,22 +171,33 @@ def _drop_unreachable(rt: Retargeter, fingertips: np.ndarray, kof: np.ndarray
     return out, dropped, res
 
 
+def held_config(cfg: RetargetConfig) -> RetargetConfig:
+    """The schedule options of the held plan (``retarget.held_*`` in place of the configured)."""
+    return dataclasses.replace(cfg, hold_steps=cfg.held_hold_steps,
+                               lead_depth_m=cfg.held_lead_depth_m, jump_m=cfg.held_jump_m)
+
+
 def plans(rt: Retargeter, fingertips: np.ndarray, sched: Schedule, sustain: np.ndarray
           ) -> list[ExpertPlan]:
     """The expert plans :func:`correct` chooses between: the configured schedule and, with
     ``retarget.held_plan``, one that holds every note to its goal release
     (``held_hold_steps``, ``held_lead_depth_m``, ``held_jump_m``)."""
-    import dataclasses
-
     out = [plan_expert(rt, fingertips, sched, sustain)]
     cfg = rt.cfg
     if cfg.held_plan:
-        held = dataclasses.replace(cfg, hold_steps=cfg.held_hold_steps,
-                                   lead_depth_m=cfg.held_lead_depth_m, jump_m=cfg.held_jump_m)
+        held = held_config(cfg)
         if held != cfg:
             out.append(dataclasses.replace(plan_expert(rt, fingertips, sched, sustain, held),
                                            name="held"))
     return out
+
+
+def spliced_plan(rt: Retargeter, fingertips: np.ndarray, sched: Schedule, sustain: np.ndarray,
+                 cut: np.ndarray) -> ExpertPlan:
+    """The held plan with the holds ``cut`` let go of (:func:`~pandora_data.robot.plan.holds_to_cut`:
+    where the configured plan's earlier release played better)."""
+    plan = plan_expert(rt, fingertips, sched, sustain, held_config(rt.cfg), cut=cut)
+    return dataclasses.replace(plan, name="spliced")
 
 
 def schedule_presses(rt: Retargeter, fingertips: np.ndarray, kof: np.ndarray) -> Schedule:
@@ -217,9 +229,12 @@ class ExpertPlan:
         ik: the IK result with the forearms where their planned commands take them.
         actions: (T, 45) its open-loop RoboPianist action (``action.nominal``).
         arm: the forearm MPC's ``(terms, servos, lo, hi)``, or None (open-loop forearms).
-        name: which schedule variant it is, for reports (``configured`` or ``held``).
+        name: which schedule variant it is, for reports (``configured``, ``held`` or
+            ``spliced``).
         holds_cut: held steps let go because the IK could not keep them on their keys
             (``retarget.hold_tol_mm``; count of finger-steps).
+        splice: for the spliced plan, the held plan's extra hold steps (finger-steps) it let go
+            of and those it kept, for its pass's report.
     """
 
     targets: np.ndarray
@@ -231,12 +246,14 @@ class ExpertPlan:
     arm: tuple | None
     name: str = "configured"
     holds_cut: int = 0
+    splice: dict | None = None
 
 
 def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
-                sustain: np.ndarray, cfg: RetargetConfig | None = None) -> ExpertPlan:
+                sustain: np.ndarray, cfg: RetargetConfig | None = None,
+                cut: np.ndarray | None = None) -> ExpertPlan:
     """Targets, IK and open-loop action of the expert (schedule options of ``cfg``, default the
-    retargeter's).
+    retargeter's; ``cut``: (T, 10) bool, steps of its holds to let go of).
 
     The forearm commands are planned against the servos (:func:`servo_forearm`) from a first IK
     with the forearms free (the last reachability check's, where it kept every press), and the IK
@@ -247,17 +264,19 @@ def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
 
     own = cfg is None or cfg == rt.cfg
     cfg = rt.cfg if cfg is None else cfg
-    targets, led, guided = expert_targets(fingertips, sched.kof, cfg)
+    targets, led, guided = expert_targets(fingertips, sched.kof, cfg, cut)
     clear, weights = ik_masks(led, guided, cfg)
     n = len(targets)
     rt.progress("retarget expert IK", n, 0)
-    checked = sched.checked if own else None  # the check solved the retargeter's own plan
+    # The check solved the retargeter's own plan.
+    checked = sched.checked if own and cut is None else None
     free = checked if checked is not None else rt.solve(targets, clear, weights)
     holds_cut = 0
     if cfg.hold_tol_mm is not None:
-        cut = infeasible_holds(led, free.error, cfg.hold_tol_mm * 1e-3)
-        holds_cut = int(cut.sum())
+        infeasible = infeasible_holds(led, free.error, cfg.hold_tol_mm * 1e-3)
+        holds_cut = int(infeasible.sum())
         if holds_cut:
+            cut = infeasible if cut is None else cut | infeasible
             targets, led, guided = expert_targets(fingertips, sched.kof, cfg, cut)
             clear, weights = ik_masks(led, guided, cfg)
             free = rt.solve(targets, clear, weights)
@@ -308,7 +327,8 @@ def better_pass(m: dict, best: dict, top_onset_f1: float) -> bool:
 
 
 def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
-            log: Callable[[str], None] = print) -> Corrected:
+            log: Callable[[str], None] = print,
+            splice: Callable[[np.ndarray], ExpertPlan] | None = None) -> Corrected:
     """Closed-loop passes with learnt feed-forward; the best by :func:`better_pass` is kept.
 
     Each plan (schedule variant, see :func:`plan_expert`) gets a first pass; the learning passes
@@ -318,10 +338,14 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     sounded a wrong one). The passes stop early once ``retarget.patience`` passes in a row did
     not beat the best.
 
-    A pass that no later pass learns from (a later plan's first pass, the last learning pass, the
-    one that will exhaust the patience) stops as soon as its onset F1 can no longer come within
-    ``_ONSET_TIE`` of the best so far (:func:`~pandora_data.metrics.onset_f1_bound`): it could
-    not be kept, so stopping it changes no result.
+    With ``retarget.splice_plans`` (and two plans), a third plan spliced from the two by their
+    first passes (:func:`~pandora_data.robot.plan.holds_to_cut`) gets a first pass too.
+
+    A pass that no later pass learns from (a later plan's first pass other than the held plan's
+    where it is spliced, the last learning pass, the one that will exhaust the patience) stops
+    as soon as its onset F1 can no longer come within ``_ONSET_TIE`` of the best so far
+    (:func:`~pandora_data.metrics.onset_f1_bound`): it could not be kept, so stopping it
+    changes no result.
     """
     from pandora_data.robot.expert import ContactMap
     from pandora_data.robot.ilc import learn_feedforward
@@ -332,9 +356,19 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     best: Corrected | None = None
     top = 0.0
     start = None
-    for plan in plans:
-        stop = None if best is None else top - _ONSET_TIE
+    splicing = splice is not None and cfg.splice_plans and len(plans) == 2
+    firsts = []
+    queue = list(plans)
+    while queue:
+        plan = queue.pop(0)
+        # The held plan's pass is played to its end where the spliced plan is judged on it.
+        stop = None if best is None or (splicing and plan.name == "held") else top - _ONSET_TIE
         rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log, stop)
+        firsts.append((plan, rep))
+        if plan.splice:
+            history[-1].update(plan.splice)
+        if splicing and plan.name == "held":
+            queue += _spliced(firsts, goal, cfg, splice)
         if rep.stopped_at is not None:
             continue
         top = max(top, rep.metrics["onset_f1"])
@@ -369,6 +403,32 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
             stale += 1
     best.history = history
     return best
+
+
+def _spliced(firsts: list, goal: np.ndarray, cfg: RetargetConfig,
+             splice: Callable[[np.ndarray], ExpertPlan]) -> list[ExpertPlan]:
+    """The spliced plan from the configured and the held plans' first passes (none where it
+    would equal one of them)."""
+    from pandora_data.metrics import onset_errors
+    from pandora_data.robot.plan import holds_to_cut
+
+    (conf, conf_rep), (held, held_rep) = firsts[:2]
+    keys = goal[:, :schema.NUM_KEYS] > 0.5
+    goal_on = keys & ~np.vstack([np.zeros((1, keys.shape[1]), dtype=bool), keys[:-1]])
+    hits, wrong = [], []
+    for rep in (held_rep, conf_rep):
+        missed, bad, _ = onset_errors(rep.key_states, goal)
+        hit, sounded = goal_on.copy(), np.zeros_like(goal_on)
+        hit[missed[:, 0], missed[:, 1]] = False
+        sounded[bad[:, 0], bad[:, 1]] = True
+        hits.append(hit)
+        wrong.append(sounded)
+    cut = holds_to_cut(held.led, conf.led, goal_on, hits, wrong, cfg.lead_steps)
+    extra = (held.led >= 0) & (conf.led < 0)
+    if not cut.any() or np.array_equal(cut, extra):
+        return []
+    counts = {"splice_let_go": int(cut.sum()), "splice_kept": int((extra & ~cut).sum())}
+    return [dataclasses.replace(splice(cut), splice=counts)]
 
 
 def _perfect(m: dict) -> bool:

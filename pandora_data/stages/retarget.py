@@ -47,7 +47,7 @@ from pandora_data.errors import StageError
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.runner import StageContext, StageSpec
 
-VERSION = 4  # bump when the stage's output changes for the same inputs and options
+VERSION = 5  # bump when the stage's output changes for the same inputs and options
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
@@ -106,7 +106,13 @@ def _read_trajectory(ctx: StageContext, n: int) -> dict[str, np.ndarray]:
 
 
 def run(ctx: StageContext) -> dict[str, Any]:
-    from pandora_data.robot.retargeter import Retargeter, correct, plans, schedule_presses
+    from pandora_data.robot.retargeter import (
+        Retargeter,
+        correct,
+        plans,
+        schedule_presses,
+        spliced_plan,
+    )
 
     cpu0 = time.process_time()
     cfg = config(ctx)
@@ -115,7 +121,8 @@ def run(ctx: StageContext) -> dict[str, Any]:
     sustain = tr["goal"][:, schema.NUM_KEYS]
     sched = schedule_presses(rt, tr["fingertips"], tr["kof"])
     candidates = plans(rt, tr["fingertips"], sched, sustain)
-    kept = correct(rt, candidates, tr["goal"], log=ctx.log)
+    kept = correct(rt, candidates, tr["goal"], log=ctx.log,
+                   splice=lambda cut: spliced_plan(rt, tr["fingertips"], sched, sustain, cut))
     plan = kept.plan
     nominal_rep = rt.replay(plan.actions)  # the plan open loop: no closed-loop correction
     report = _report(rt, sched, plan, kept, nominal_rep)

@@ -54,7 +54,7 @@ def test_stage_writes_episode_and_report(song_dir):
         assert 0.0 <= report[key]["coverage"] <= 1.0
     _, meta = tables.read_table(song_dir.episode)
     assert meta["replay"] == report["replay"]  # the episode carries its figures (for info)
-    assert report["plan"] in ("configured", "held")
+    assert report["plan"] in ("configured", "held", "spliced")
     assert report["hold_steps_let_go_by_ik"] == 0  # retarget.hold_tol_mm is off by default
     assert set(report["ik_error_mm"]) == {"median", "p95"}
     assert report["ik_error_mm"]["median"] < 2.0
@@ -138,6 +138,90 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
     out = release_for_jumps(solo, speed_m_s=0.6)
     assert (out[12:20, 9] == bass).all() and (out[:2, 9] == chord).all()
     assert (out[6:12, 9] == -1).all()
+
+
+def test_holds_to_cut_lets_go_only_where_the_configured_release_played_better():
+    from pandora_data.piano import pitch_to_key
+    from pandora_data.robot.plan import holds_to_cut
+
+    n, lead = 30, 1
+    bass, chord, top = pitch_to_key(36), pitch_to_key(55), pitch_to_key(72)
+    held = np.full((n, 10), -1)
+    held[0:20, 9] = bass  # the left little finger holds a bass note ...
+    held[11:20, 5] = chord  # ... while the left thumb strikes (led) at step 11
+    held[0:8, 0] = top  # the right thumb holds a note to step 8 ...
+    held[14:20, 1] = top + 2  # ... and the hand plays its next one (led) at step 14
+    configured = held.copy()
+    configured[8:20, 9] = -1  # the configured plan lets go of the bass for the leap
+    configured[6:8, 0] = -1  # and of the right thumb's note two steps early
+    goal_on = np.zeros((n, 88), dtype=bool)
+    goal_on[1, bass] = goal_on[12, chord] = goal_on[1, top] = goal_on[15, top + 2] = True
+    none = np.zeros_like(goal_on)
+
+    # Both passes play every onset: the holds are kept.
+    cut = holds_to_cut(held, configured, goal_on, [goal_on, goal_on], [none, none], lead)
+    assert not cut.any()
+    # The held pass misses the chord the thumb leaps to: the bass is let go as configured; the
+    # right hand's hold, judged on its own window, is kept.
+    missed = goal_on.copy()
+    missed[12, chord] = False
+    cut = holds_to_cut(held, configured, goal_on, [missed, goal_on], [none, none], lead)
+    assert cut[8:20, 9].all() and cut.sum() == 12
+    # A wrong onset the held pass sounds within the right hand's window cuts that hold too; one
+    # after the window does not.
+    stray = none.copy()
+    stray[10, top + 1] = True
+    cut = holds_to_cut(held, configured, goal_on, [goal_on, goal_on], [stray, none], lead)
+    assert cut[6:8, 0].all() and cut[8:20, 9].all()
+    late = none.copy()
+    late[25, top + 1] = True
+    cut = holds_to_cut(held, configured, goal_on, [goal_on, goal_on], [late, none], lead)
+    assert not cut.any()
+    # Where the configured pass did worse, the held plan's hold stays.
+    cut = holds_to_cut(held, configured, goal_on, [goal_on, missed], [none, none], lead)
+    assert not cut.any()
+
+
+def test_the_spliced_plan_is_judged_on_the_two_first_passes():
+    from types import SimpleNamespace
+
+    from pandora_data.piano import pitch_to_key
+    from pandora_data.robot.config import RetargetConfig
+    from pandora_data.robot.retargeter import ExpertPlan, _spliced
+
+    n = 30
+    bass, chord = pitch_to_key(36), pitch_to_key(55)
+    held = np.full((n, 10), -1)
+    held[0:20, 9] = bass
+    held[11:20, 5] = chord
+    configured = held.copy()
+    configured[8:20, 9] = -1
+    goal = np.zeros((n, 89))
+    goal[1:21, bass] = goal[12:21, chord] = 1.0
+    played = np.zeros((n, 88), dtype=bool)
+    played[1:21, bass] = True  # the held pass holds the bass and never sounds the chord
+    conf_played = np.zeros((n, 88), dtype=bool)
+    conf_played[1:9, bass] = conf_played[12:21, chord] = True
+    firsts = [(SimpleNamespace(led=configured), SimpleNamespace(key_states=conf_played)),
+              (SimpleNamespace(led=held), SimpleNamespace(key_states=played))]
+    cuts = []
+
+    def splice(cut):
+        cuts.append(cut)
+        return ExpertPlan(*[None] * 7, name="spliced")
+
+    assert _spliced(firsts, goal, RetargetConfig(), splice) == []
+    # Every extra hold of the held plan is cut: that is the configured plan again, not played.
+    assert not cuts
+    held[22:28, 0] = pitch_to_key(72)  # a right-hand note both plans hold and both passes play
+    held[28:30, 0] = pitch_to_key(72)
+    configured[22:28, 0] = pitch_to_key(72)
+    goal[23:30, pitch_to_key(72)] = 1.0
+    played[23:30, pitch_to_key(72)] = conf_played[23:29, pitch_to_key(72)] = True
+    [plan] = _spliced(firsts, goal, RetargetConfig(), splice)
+    [cut] = cuts
+    assert cut[8:20, 9].all() and cut.sum() == 12  # the bass is let go, the right hand holds on
+    assert plan.splice == {"splice_let_go": 12, "splice_kept": 2}
 
 
 def test_infeasible_holds_lets_go_only_from_where_the_ik_loses_the_key():
@@ -400,9 +484,9 @@ def test_candidates_resumed_from_the_best_rollout_change_no_choice(tmp_path, mon
 
 
 def test_a_pass_that_cannot_be_kept_stops_early_and_changes_no_result(tmp_path, monkeypatch):
-    """The held plan's first pass stops once its onset F1 cannot come within the tie of the
-    configured plan's; the kept pass and its actions are those of a run with every pass played
-    to its end."""
+    """The spliced plan's first pass stops once its onset F1 cannot come within the tie of the
+    configured plan's (the held plan's, which the splice is judged on, is played to its end);
+    the kept pass and its actions are those of a run with every pass played to its end."""
     import pandora_data.robot.env as env_mod
 
     src = tmp_path / "chords.mid"
@@ -422,7 +506,9 @@ def test_a_pass_that_cannot_be_kept_stops_early_and_changes_no_result(tmp_path, 
     options = {"retarget.correction_passes": 1}
     actions, report = _retarget(tmp_path / "stopping", src, options)
     stopped = [p for p in report["passes"] if "stopped_at" in p]
-    assert stopped and stopped[0]["plan"] == "held"
+    assert [p["plan"] for p in report["passes"][:3]] == ["configured", "held", "spliced"]
+    assert [p["plan"] for p in stopped] == ["spliced"]
+    assert report["passes"][2]["splice_let_go"] > 0
     assert stopped[0]["stopped_at"] < report["frames"]
     monkeypatch.setattr(env_mod, "onset_f1_bound", lambda *args, **kwargs: 1.0)
     full_actions, full = _retarget(tmp_path / "full", src, options)
