@@ -167,7 +167,8 @@ class RetargetConfig:
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""
-        checks = {            "press_depth_m": 0.0 <= self.press_depth_m <= 0.03,
+        checks = {
+            "press_depth_m": 0.0 <= self.press_depth_m <= 0.03,
             "clearance_m": 0.0 <= self.clearance_m <= 0.1,
             "correction_passes": 0 <= self.correction_passes <= 50,
             "ilc_gain": 0.0 <= self.ilc_gain <= 2.0,
