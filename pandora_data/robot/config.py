@@ -59,6 +59,11 @@ class RetargetConfig:
             (nocturne's spliced pass cannot reach the configured plan's onsets and stops). With
             ``held_jump_m`` 1 (no hold cut for leaps) v10 kept its held plan at 0.822 / 0.936
             and nocturne's held pass fell to 0.598 onset F1.
+        splice_rounds: splices made in turn: each later one judges the last spliced plan's
+            remaining extra holds against the configured plan's pass (count). Kept pass,
+            per-step F1 / onset F1 (wrong onsets), 1 -> 2 rounds (2026-12-22): v10 0.801 /
+            0.951 (5) -> 0.817 / 0.943 (3), t13 0.731 / 0.912 (21) -> 0.688 / 0.910, nocturne
+            unchanged, for 38 % more CPU on nocturne: the default stays 1.
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
@@ -147,6 +152,7 @@ class RetargetConfig:
     held_lead_depth_m: float | None = -0.005
     held_jump_m: float = 0.12
     splice_plans: bool = True
+    splice_rounds: int = 1
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
@@ -178,6 +184,7 @@ class RetargetConfig:
             "hold_steps": -5 <= self.hold_steps <= 5,
             "lead_depth_m": self.lead_depth_m is None or -0.03 <= self.lead_depth_m <= 0.03,
             "hold_near_m": self.hold_near_m is None or self.hold_near_m >= 0.0,
+            "splice_rounds": 1 <= self.splice_rounds <= 5,
             "held_hold_steps": -5 <= self.held_hold_steps <= 5,
             "held_jump_m": self.held_jump_m >= 0.0,
             "held_lead_depth_m": self.held_lead_depth_m is None

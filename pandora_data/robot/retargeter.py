@@ -339,7 +339,8 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     not beat the best.
 
     With ``retarget.splice_plans`` (and two plans), a third plan spliced from the two by their
-    first passes (:func:`~pandora_data.robot.plan.holds_to_cut`) gets a first pass too.
+    first passes (:func:`~pandora_data.robot.plan.holds_to_cut`) gets a first pass too, and with
+    ``retarget.splice_rounds`` > 1 so does each further splice of the last one.
 
     A pass that no later pass learns from (a later plan's first pass other than the held plan's
     where it is spliced, the last learning pass, the one that will exhaust the patience) stops
@@ -361,14 +362,20 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     queue = list(plans)
     while queue:
         plan = queue.pop(0)
-        # The held plan's pass is played to its end where the spliced plan is judged on it.
-        stop = None if best is None or (splicing and plan.name == "held") else top - _ONSET_TIE
+        # A pass a splice is judged on (the held plan's, a spliced plan's before the last
+        # round) is played to its end.
+        again = plan.splice is not None and plan.splice["splice_round"] < cfg.splice_rounds
+        judged = splicing and (plan.name == "held" or again)
+        stop = None if best is None or judged else top - _ONSET_TIE
         rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log, stop)
         firsts.append((plan, rep))
         if plan.splice:
             history[-1].update(plan.splice)
         if splicing and plan.name == "held":
             queue += _spliced(firsts, goal, cfg, splice)
+        elif judged:
+            queue += _spliced([firsts[0], (plan, rep)], goal, cfg, splice, held=firsts[1][0],
+                              done=plan.splice["splice_round"])
         if rep.stopped_at is not None:
             continue
         top = max(top, rep.metrics["onset_f1"])
@@ -406,13 +413,20 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
 
 
 def _spliced(firsts: list, goal: np.ndarray, cfg: RetargetConfig,
-             splice: Callable[[np.ndarray], ExpertPlan]) -> list[ExpertPlan]:
+             splice: Callable[[np.ndarray], ExpertPlan], held: ExpertPlan | None = None,
+             done: int = 0) -> list[ExpertPlan]:
     """The spliced plan from the configured and the held plans' first passes (none where it
-    would equal one of them)."""
+    would equal one of them).
+
+    A later round (``retarget.splice_rounds``) is given the configured pass and the last spliced
+    plan's in ``firsts``, the held plan as ``held`` and the rounds ``done``: the last spliced
+    plan's remaining extra holds are judged against the configured pass, on top of its cuts.
+    """
     from pandora_data.metrics import onset_errors
     from pandora_data.robot.plan import holds_to_cut
 
-    (conf, conf_rep), (held, held_rep) = firsts[:2]
+    (conf, conf_rep), (base, held_rep) = firsts[:2]
+    held = base if held is None else held
     keys = goal[:, :schema.NUM_KEYS] > 0.5
     goal_on = keys & ~np.vstack([np.zeros((1, keys.shape[1]), dtype=bool), keys[:-1]])
     hits, wrong = [], []
@@ -423,11 +437,14 @@ def _spliced(firsts: list, goal: np.ndarray, cfg: RetargetConfig,
         sounded[bad[:, 0], bad[:, 1]] = True
         hits.append(hit)
         wrong.append(sounded)
-    cut = holds_to_cut(held.led, conf.led, goal_on, hits, wrong, cfg.lead_steps)
-    extra = (held.led >= 0) & (conf.led < 0)
-    if not cut.any() or np.array_equal(cut, extra):
+    cut = holds_to_cut(base.led, conf.led, goal_on, hits, wrong, cfg.lead_steps)
+    remaining = (base.led >= 0) & (conf.led < 0)
+    if not cut.any() or np.array_equal(cut, remaining):
         return []
-    counts = {"splice_let_go": int(cut.sum()), "splice_kept": int((extra & ~cut).sum())}
+    cut |= (held.led >= 0) & (base.led < 0)  # the earlier rounds' cuts
+    extra = (held.led >= 0) & (conf.led < 0)
+    counts = {"splice_round": done + 1, "splice_let_go": int(cut.sum()),
+              "splice_kept": int((extra & ~cut).sum())}
     return [dataclasses.replace(splice(cut), splice=counts)]
 
 
