@@ -24,9 +24,13 @@ its travel only), and released ``hold_steps`` after the goal releases them (a ke
 step t is already up after it). Holds that would keep a hand from leaping to its next onset are
 released early (:func:`~pandora_data.robot.plan.release_for_jumps`), presses the IK cannot reach
 are handed to the other hand's thumb or rolled (:func:`~pandora_data.robot.plan.hand_over`), else
-dropped. The closed-loop passes (:mod:`pandora_data.robot.retargeter`,
-:mod:`pandora_data.robot.ilc`) learn a feed-forward from each pass's tracking errors; the kept
-pass is chosen by note-onset F1, then per-step F1 (never with more wrong onsets).
+dropped. Three plans compete in a first closed-loop pass each: the configured one, a held one
+(``retarget.held_*``: holds to the goal release, only leaps over 12 cm cut) and one spliced from
+the two (``retarget.splice_plans``: the held plan, letting go of a hold only where the
+configured plan's pass played that hand's next onsets better). The closed-loop passes
+(:mod:`pandora_data.robot.retargeter`, :mod:`pandora_data.robot.ilc`) then learn a feed-forward
+from each pass's tracking errors; the kept pass is chosen by note-onset F1, then per-step F1
+(never with more wrong onsets).
 
 The report gives, for the kept pass (``replay``) and the nominal (``nominal_replay``),
 RoboPianist's per-step precision/recall/F1, note-onset F1 and the key-down ``coverage`` of the
