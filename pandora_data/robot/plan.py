@@ -40,6 +40,12 @@ _RELEASE_M = 0.006  # above the key top between two strikes of the same key
 _CALM_STEPS = 4  # a press is led at a shallow depth only after this many steps without presses
 
 
+def _hand(f: int) -> slice:
+    """The columns (fingers) of finger f's hand."""
+    first = f - f % schema.FINGERS_PER_HAND
+    return slice(first, first + schema.FINGERS_PER_HAND)
+
+
 def press_end(kof: np.ndarray, t: int, f: int) -> int:
     """The step after the run of finger f's key that covers step t (t's key held from t on)."""
     key = kof[t, f]
@@ -68,8 +74,7 @@ def lead_schedule(key_of_finger: np.ndarray, lead: int, hold: int | None = None,
     y = geometry().center[:, 1]
     for f in range(key_of_finger.shape[1]):
         col = key_of_finger[:, f]
-        hand = slice(f - f % schema.FINGERS_PER_HAND, f - f % schema.FINGERS_PER_HAND
-                     + schema.FINGERS_PER_HAND)
+        hand = _hand(f)
         runs = [(int(t), press_end(key_of_finger, int(t), f)) for t in np.nonzero(starts[:, f])[0]]
         for i, (s, e) in enumerate(runs):
             s2, e2 = max(s - lead, 0), min(e + hold, n)
@@ -317,8 +322,7 @@ def holds_to_cut(held: np.ndarray, configured: np.ndarray, goal_onsets: np.ndarr
     tol = ONSET_TOLERANCE_STEPS
     extra = (held >= 0) & (configured < 0)
     for f in range(held.shape[1]):
-        hand = slice(f - f % schema.FINGERS_PER_HAND,
-                     f - f % schema.FINGERS_PER_HAND + schema.FINGERS_PER_HAND)
+        hand = _hand(f)
         d = np.diff(np.r_[0, extra[:, f].astype(np.int8), 0])
         for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True):
             nxt = np.flatnonzero(starts[a:, hand].any(axis=1))

@@ -371,11 +371,9 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
         firsts.append((plan, rep))
         if plan.splice:
             history[-1].update(plan.splice)
-        if splicing and plan.name == "held":
-            queue += _spliced(firsts, goal, cfg, splice)
-        elif judged:
-            queue += _spliced([firsts[0], (plan, rep)], goal, cfg, splice, held=firsts[1][0],
-                              done=plan.splice["splice_round"])
+        if judged:
+            done = plan.splice["splice_round"] if plan.splice else 0
+            queue += _spliced(firsts[0], (plan, rep), firsts[1][0], goal, cfg, splice, done)
         if rep.stopped_at is not None:
             continue
         top = max(top, rep.metrics["onset_f1"])
@@ -412,23 +410,23 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     return best
 
 
-def _spliced(firsts: list, goal: np.ndarray, cfg: RetargetConfig,
-             splice: Callable[[np.ndarray], ExpertPlan], held: ExpertPlan | None = None,
-             done: int = 0) -> list[ExpertPlan]:
-    """The spliced plan from the configured and the held plans' first passes (none where it
-    would equal one of them).
+def _spliced(configured: tuple, last: tuple, held: ExpertPlan, goal: np.ndarray,
+             cfg: RetargetConfig, splice: Callable[[np.ndarray], ExpertPlan], done: int = 0
+             ) -> list[ExpertPlan]:
+    """The next spliced plan (none where it would equal the configured or the last plan).
 
-    A later round (``retarget.splice_rounds``) is given the configured pass and the last spliced
-    plan's in ``firsts``, the held plan as ``held`` and the rounds ``done``: the last spliced
-    plan's remaining extra holds are judged against the configured pass, on top of its cuts.
+    ``configured`` and ``last`` are (plan, first pass) pairs: the configured plan's and the
+    plan last spliced from (the held plan itself in the first round, ``done`` = 0; in a later
+    round of ``retarget.splice_rounds`` the last spliced plan, whose remaining extra holds are
+    judged against the configured pass on top of its cuts).
     """
     from pandora_data.metrics import onset_errors
     from pandora_data.robot.plan import holds_to_cut
+    from pandora_data.robot.schedule import step_before
 
-    (conf, conf_rep), (base, held_rep) = firsts[:2]
-    held = base if held is None else held
+    (conf, conf_rep), (base, held_rep) = configured, last
     keys = goal[:, :schema.NUM_KEYS] > 0.5
-    goal_on = keys & ~np.vstack([np.zeros((1, keys.shape[1]), dtype=bool), keys[:-1]])
+    goal_on = keys & ~step_before(keys, fill=False)
     hits, wrong = [], []
     for rep in (held_rep, conf_rep):
         missed, bad, _ = onset_errors(rep.key_states, goal)

@@ -210,7 +210,7 @@ def test_the_spliced_plan_is_judged_on_the_two_first_passes():
         cuts.append(cut)
         return ExpertPlan(*[None] * 7, name="spliced")
 
-    assert _spliced(firsts, goal, RetargetConfig(), splice) == []
+    assert _spliced(*firsts, firsts[1][0], goal, RetargetConfig(), splice) == []
     # Every extra hold of the held plan is cut: that is the configured plan again, not played.
     assert not cuts
     held[22:28, 0] = pitch_to_key(72)  # a right-hand note both plans hold and both passes play
@@ -220,7 +220,7 @@ def test_the_spliced_plan_is_judged_on_the_two_first_passes():
     played[23:30, pitch_to_key(72)] = conf_played[23:29, pitch_to_key(72)] = True
     held[22:26, 1] = pitch_to_key(74)  # and another, which the configured plan lets go at 24
     configured[22:24, 1] = pitch_to_key(74)
-    [plan] = _spliced(firsts, goal, RetargetConfig(), splice)
+    [plan] = _spliced(*firsts, firsts[1][0], goal, RetargetConfig(), splice)
     [cut] = cuts
     assert cut[8:20, 9].all() and cut.sum() == 12  # the bass is let go, the right hand holds on
     assert plan.splice == {"splice_round": 1, "splice_let_go": 12, "splice_kept": 4}
@@ -232,12 +232,12 @@ def test_the_spliced_plan_is_judged_on_the_two_first_passes():
     spliced_played[8:21, bass] = False
     spliced_played[29, pitch_to_key(73)] = True
     second = [firsts[0], (SimpleNamespace(led=spliced), SimpleNamespace(key_states=spliced_played))]
-    [plan] = _spliced(second, goal, RetargetConfig(), splice, held=firsts[1][0], done=1)
+    [plan] = _spliced(*second, firsts[1][0], goal, RetargetConfig(), splice, done=1)
     assert cuts[-1][8:20, 9].all() and cuts[-1][28:30, 0].all() and cuts[-1].sum() == 14
     assert plan.splice == {"splice_round": 2, "splice_let_go": 14, "splice_kept": 2}
     # A round that would cut every hold left is the configured plan again: no plan.
     spliced_played[24, pitch_to_key(75)] = True
-    assert _spliced(second, goal, RetargetConfig(), splice, held=firsts[1][0], done=1) == []
+    assert _spliced(*second, firsts[1][0], goal, RetargetConfig(), splice, done=1) == []
 
 
 def test_infeasible_holds_lets_go_only_from_where_the_ik_loses_the_key():
