@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from pandora_data import schema
-from pandora_data.metrics import ONSET_TOLERANCE_STEPS, robopianist_prf
+from pandora_data.metrics import ONSET_TOLERANCE_STEPS
 from pandora_data.robot.action import FOREARM_ACTIONS
 from pandora_data.robot.env import as_stored
 from pandora_data.robot.schedule import press_starts, step_before
@@ -154,6 +154,8 @@ class ClosedLoopExpert:
         # Forearm MPC: (terms, servos, lo, hi) from servo_forearm, or None (open-loop plan).
         self.arm_terms, self.servos, self.arm_lo, self.arm_hi = arm if arm else (None,) * 4
         self.gate_m = cfg.gate_mm * 1e-3
+        # Every step replaces these arrays and never writes into them, so a shallow copy of
+        # the dict is a snapshot (the rollouts take one per step).
         self.state = {
             "joint_corr": np.zeros(schema.ACTION_DIM - 1),
             "joint_int": np.zeros(schema.ACTION_DIM - 1),
@@ -186,6 +188,10 @@ class ClosedLoopExpert:
         self.pruned = 0  # candidate rollouts stopped once they could not beat the best
         self.skipped = 0  # candidates that change no step of their window (not played)
         self._steps: list | None = None  # the last completed rollout's steps
+        # The candidate rollouts of the last decision: (its step, [(their corrections over the
+        # window, their steps)]), for the next decision's candidates (:meth:`_carried`).
+        self._candidates_at: tuple[int, list] = (-1, [])
+        self.carried = 0  # candidate rollouts that took steps from the decision before's
         self.lookahead = cfg.lookahead
         self.release = cfg.lookahead_release
         self.hold_down = cfg.lookahead_hold_down
@@ -275,7 +281,7 @@ class ClosedLoopExpert:
             self.memo[key] = out
         return out
 
-    def _observe(self, k: int, view, record: bool) -> None:
+    def _observe(self, k: int, view, record: bool, active: np.ndarray | None = None) -> None:
         from pandora_data.piano import geometry
 
         st = self.state
@@ -327,7 +333,7 @@ class ClosedLoopExpert:
             else:
                 lift[f] = _ONLINE_LIFT_M
         deep = np.zeros(schema.NUM_FINGERS)
-        active = view.activation()
+        active = view.activation() if active is None else active
         tips = view.tips()
         prev_tips = st["prev_tips"]
         ahead = tips[:, 1] + (tips[:, 1] - prev_tips[:, 1]) if prev_tips is not None else tips[:, 1]
@@ -365,15 +371,15 @@ class ClosedLoopExpert:
 
         With ``ref`` (the steps of a rollout from k whose corrections equal this one's before
         step ``start``), steps k .. start - 1 are taken from it and the physics and controller
-        resume from its state after step start - 1: those steps would play the same.
+        resume from its state after step start - 1: those steps would play the same. A
+        candidate also takes the steps of a candidate rolled out at the decision before
+        (:meth:`_carried`) where that gives more of them.
 
         Returns:
             (onsets hit minus wrong onsets, or the bound it stopped at; fingertips after each
             step k..; the fingers that touched the wrongly sounded keys; those of them whose
             held key bounced; whether the window went perfectly), as :meth:`_score`.
         """
-        import copy
-
         sim = self.sim
         end = self._window_end(k)
         goals = self._goal_window(k, end)
@@ -381,47 +387,100 @@ class ClosedLoopExpert:
             best = self._best_possible(k, end, goals)
             if best <= bound:
                 return best, [], set(), set(), False, False
-        saved = copy.deepcopy(self.state)
+        saved = dict(self.state)
         resolves = self.resolves
         steps = self._reuse(k) if base else None
-        if steps is None and ref is not None and start is not None and start > k:
-            steps = ref[:start - k]
-            self._resume(steps[-1][2])
-        elif steps is None:
-            sim.load()
-            steps = []
+        if steps is None:
+            steps = ref[:start - k] if ref is not None and start is not None and start > k else []
+            if not base:
+                carried = self._carried(k, end)
+                if len(carried) > len(steps):
+                    steps = carried
+                    self.carried += 1
+            if steps:
+                self._resume(steps[-1][2])
+            else:
+                sim.load()
         for s in range(k + len(steps), end):
-            before = sim.activation()
+            # The key states before the step are those after the last one played (or resumed
+            # from).
+            before = steps[-1][4] if steps else sim.activation()
             self.rollout_steps[int(not base)] += 1
             sim.step(self._act(s, self.plan[s]))
-            self._observe(s, sim, record=False)
             after = sim.activation()
+            self._observe(s, sim, record=False, active=after)
             new = np.nonzero(after & ~before)[0]
             touches = self.cmap.touches(sim) if len(new) else []
             played = [(s, int(key), {f for kk, f in touches if kk == key}) for key in new]
-            snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), copy.deepcopy(self.state),
+            snap = (sim.data.qpos.copy(), sim.data.qvel.copy(), dict(self.state),
                     sim.state())
             steps.append((played, sim.tips(), snap, self._step_f1(s, after), after))
             if bound is not None and s + 1 < end:
                 reachable = self._reachable(goals, steps, s, end)
                 if reachable <= bound:
+                    self._keep_candidate(k, end, steps)
                     self.state = saved
                     self.resolves = resolves
                     self.pruned += 1
                     return reachable, [], set(), set(), False, False
         if base:
             self._window = (k, self._version, steps)
+        else:
+            self._keep_candidate(k, end, steps)
         self.state = saved
         self.resolves = resolves
         self._steps = steps
         return self._score(k, end, steps)
 
+    def _keep_candidate(self, k: int, end: int, steps: list) -> None:
+        """Keeps a candidate's rollout from k (its steps and its corrections over k .. end - 1)
+        for the candidates of the decision at k + 1 (:meth:`_carried`)."""
+        if self._candidates_at[0] != k:
+            self._candidates_at = (k, [])
+        rows = tuple(a[k:end].copy() for a in self.corrections)
+        self._candidates_at[1].append((rows, steps))
+
+    def _carried(self, k: int, end: int) -> list:
+        """Steps k .. of a candidate rolled out at the decision before (from k - 1) that this
+        rollout would play the same (none: an empty list).
+
+        Such a rollout started from the state the real step k - 1 started from. Where it gave
+        step k - 1 the corrections the real step was given, and its physics and controller
+        after that step are the real ones now (checked, as :meth:`_reuse` does), each of its
+        later steps whose corrections equal this rollout's (every step before it too) plays
+        the same here: the physics is deterministic and a step depends on the state before it
+        and its own corrections only. The candidates of successive decisions overlap (a press
+        two steps ahead is decided on again one step ahead, where pressing it deeper or
+        earlier changes the same steps), so most of their window is already played.
+        """
+        at, kept = self._candidates_at
+        if at != k - 1 or not kept:
+            return []
+        now = self.corrections
+        here = tuple(a[k - 1:end] for a in now)
+        data = self.view.data
+        best: list = []
+        for rows, steps in kept:
+            n = min(len(steps), len(here[0]))
+            if n <= len(best) + 1:
+                continue
+            same = np.ones(n, dtype=bool)
+            for a, b in zip(rows, here, strict=True):
+                same &= (a[:n] == b[:n]).reshape(n, -1).all(axis=1)
+            m = int(np.argmin(same)) if not same.all() else n  # steps from k - 1 alike
+            if m - 1 <= len(best):
+                continue
+            qpos, qvel, state = steps[0][2][:3]
+            if not (np.array_equal(qpos, data.qpos) and np.array_equal(qvel, data.qvel)
+                    and _same_state(state, self.state)):
+                continue
+            best = steps[1:m]
+        return best
+
     def _resume(self, snap: tuple) -> None:
         """Puts the physics copy and the controller in a rollout step's recorded state."""
-        import copy
-
         self.sim.restore(snap[3])
-        self.state = copy.deepcopy(snap[2])
+        self.state = dict(snap[2])
 
     def _first_change(self, saved: tuple[np.ndarray, ...], k: int, end: int) -> int | None:
         """The first step in k .. end - 1 whose corrections differ from ``saved`` (None: none)."""
@@ -486,7 +545,10 @@ class ClosedLoopExpert:
     def _step_f1(self, s: int, active: np.ndarray) -> float:
         """RoboPianist's F1 of step s's key states (1 where neither the goal nor the keys have
         anything down)."""
-        return robopianist_prf(active[None], self.goal[s][None])["f1"]
+        goal = self.goal[s]
+        tp = int(np.count_nonzero(active & goal))
+        wrong = int(np.count_nonzero(active != goal))  # false positives and negatives
+        return 2 * tp / (2 * tp + wrong) if tp or wrong else 1.0
 
     def _score(self, k: int, end: int, steps: list
                ) -> tuple[float, list[np.ndarray], set[int], set[int], bool, bool]:

@@ -482,6 +482,7 @@ def _one_pass(rt: Retargeter, plan: ExpertPlan, goal: np.ndarray, cmap, memo: di
                     "wrong": int(m["onsets_wrong"]), "online_resolves": expert.resolves,
                     "gated": expert.gated, "lookahead_corrections": expert.chosen,
                     "rollouts_reused": expert.reused, "candidate_rollouts": expert.tried,
+                    "candidates_carried": expert.carried,
                     "rollout_steps": list(expert.rollout_steps),
                     "rollouts_pruned": expert.pruned, "candidates_unplayed": expert.skipped,
                     "seconds": round(time.perf_counter() - t0, 2)})

@@ -499,6 +499,27 @@ def test_candidates_resumed_from_the_best_rollout_change_no_choice(tmp_path, mon
     np.testing.assert_array_equal(actions, whole_actions)
 
 
+def test_candidates_carried_from_the_decision_before_change_no_choice(tmp_path, monkeypatch):
+    """A candidate that takes the steps a candidate of the decision before already played
+    (where its corrections and the real step agree) is exact: the pass applies the same actions
+    as with none carried over, for fewer physics steps."""
+    from pandora_data.robot.expert import ClosedLoopExpert
+
+    src = _four_chords(tmp_path / "chords.mid")
+
+    options = {"retarget.correction_passes": 0, "retarget.held_plan": False}
+    actions, report = _retarget(tmp_path / "carried", src, options)
+    carried = report["passes"][0]
+    monkeypatch.setattr(ClosedLoopExpert, "_carried", lambda self, k, end: [])
+    fresh_actions, report = _retarget(tmp_path / "fresh", src, options)
+    fresh = report["passes"][0]
+    assert carried["candidates_carried"] > 0 and fresh["candidates_carried"] == 0
+    assert carried["candidate_rollouts"] == fresh["candidate_rollouts"]
+    assert carried["rollout_steps"][1] < fresh["rollout_steps"][1]
+    assert carried["lookahead_corrections"] == fresh["lookahead_corrections"] > 0
+    np.testing.assert_array_equal(actions, fresh_actions)
+
+
 def test_a_pass_that_cannot_be_kept_stops_early_and_changes_no_result(tmp_path, monkeypatch):
     """The spliced plan's first pass stops once its onset F1 cannot come within the tie of the
     configured plan's (the held plan's, which the splice is judged on, is played to its end);
