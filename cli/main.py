@@ -267,7 +267,7 @@ def eval_(
                                              "(default: the checkpoint's, 0: deterministic; 1: "
                                              "samples)."),
 ) -> None:
-    """Closed-loop RoboPianist rollouts: policy vs IK nominal (and the expert, where the song has
+    """Closed-loop RoboPianist rollouts: policy vs open-loop nominal (and the expert, where the song has
     an episode); writes eval.json and eval.md."""
     _check_run_dir(checkpoint, "--checkpoint")
     out = out if out is not None else checkpoint / "eval"

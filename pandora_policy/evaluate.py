@@ -1,7 +1,8 @@
-"""Closed-loop evaluation in RoboPianist: policy rollouts vs the IK nominal, metrics and tables.
+"""Closed-loop evaluation in RoboPianist: policy rollouts vs the open-loop nominal, metrics and tables.
 
 For each evaluated song (one shard episode carrying its aligned MIDI), two rollouts run in
-RoboPianist's physics: the IK nominal alone (``action.nominal`` replayed open-loop) and the policy
+RoboPianist's physics: the nominal alone (``action.nominal``, the plan's IK action with the
+feed-forward learnt over its open-loop replays, replayed open-loop) and the policy
 in the loop with a receding horizon — every Ta steps it samples a Tp-step chunk with DDIM from the
 last To observations and executes Ta of its actions (from the current step on), each added to the
 episode's nominal (residual policies). Metrics come from :mod:`pandora_data.metrics`: RoboPianist's
@@ -37,7 +38,7 @@ from .policy import DiffusionPolicy, load_policy
 METRICS = ("precision", "recall", "f1", "onset_f1")
 _METRIC_TITLES = {"precision": "Precision", "recall": "Recall", "f1": "F1",
                   "onset_f1": "Onset F1"}
-NOMINAL_NAME = "IK nominal"
+NOMINAL_NAME = "open-loop nominal"
 EXPERT_NAME = "Expert (demonstration)"
 POLICY_NAME = "Residual DDIM policy"
 ABSOLUTE_POLICY_NAME = "DDIM policy (absolute)"

@@ -136,6 +136,17 @@ class RetargetConfig:
             the first pass over the held one), for 43 % more CPU. In the corpus preset (one
             pass) on 6 chorales 0.712 / 0.850 -> 0.729 / 0.844 for 41 % more: the preset keeps
             it off.
+        nominal_passes: open-loop replays of the kept plan after the first, each with a
+            feed-forward learnt from the last one's tracking errors
+            (:func:`~pandora_data.robot.retargeter.learn_nominal`): the episode's
+            ``action.nominal`` is the best of them (count; 0: the plan's IK action as it is).
+        nominal_gain: the learning gain between those replays (1: the whole last error).
+            Kept nominal, per-step F1 / onset F1, 0.5 over 4 replays against 1 over 2: v10
+            0.769 / 0.815 against 0.740 / 0.776, chorales bwv269 0.607 / 0.612 against 0.584 /
+            0.579 and bwv347 0.570 / 0.629 against 0.580 / 0.617, nocturne 0.595 / 0.735
+            against 0.604 / 0.736 (1 over 8: 0.604 at the second, then 0.56-0.59).
+        nominal_onset_slack: a learnt nominal is kept only while its note-onset F1 is no more
+            than this below the plain plan's (its per-step F1 decides among those).
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -170,6 +181,9 @@ class RetargetConfig:
     hold_tol_mm: float | None = None
     lookahead_hold_down: bool = False
     lookahead_timing: bool = True
+    nominal_passes: int = 4
+    nominal_gain: float = 0.5
+    nominal_onset_slack: float = 0.03
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""
@@ -199,6 +213,9 @@ class RetargetConfig:
             "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,
             "joint_ki": 0.0 <= self.joint_ki <= 2.0,
             "hold_tol_mm": self.hold_tol_mm is None or self.hold_tol_mm > 0.0,
+            "nominal_passes": 0 <= self.nominal_passes <= 20,
+            "nominal_gain": 0.0 <= self.nominal_gain <= 2.0,
+            "nominal_onset_slack": 0.0 <= self.nominal_onset_slack <= 1.0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -1,9 +1,12 @@
-"""Iterative learning control between the corrected expert's closed-loop passes.
+"""Iterative learning control: a feed-forward learnt from one replay's tracking errors for the next.
 
 The hand servos are weak for their loads (the thumb base's kp is 0.4, the wrist's 8): a thumb
 held back by its key or a wrist pushed up by the keys under the other fingers misses its plan the
 same way every pass. :func:`learn_feedforward` adds what they missed last pass to the next
-pass's commands (:class:`~pandora_data.robot.expert.ClosedLoopExpert` ``feedforward``).
+pass's commands: between the corrected expert's closed-loop passes
+(:class:`~pandora_data.robot.expert.ClosedLoopExpert` ``feedforward``) and between the open-loop
+replays of the plan that make the episode's nominal (:class:`OpenLoopPlayer`,
+:func:`pandora_data.robot.retargeter.learn_nominal`).
 """
 
 from __future__ import annotations
@@ -44,3 +47,36 @@ def learn_feedforward(feedforward: np.ndarray, error: np.ndarray, led: np.ndarra
         fingers = slice(h * schema.FINGERS_PER_HAND, (h + 1) * schema.FINGERS_PER_HAND)
         step[~busy[:, fingers].any(axis=1), h * hand_actions:(h + 1) * hand_actions] = 0.0
     return feedforward + step
+
+
+class OpenLoopPlayer:
+    """The plan's action plus a fixed feed-forward, open loop (a
+    :func:`~pandora_data.robot.env.replay` ``controller`` that reads but never reacts).
+
+    It records each step's tracking error (planned minus measured hand actuator length after the
+    step) for :func:`learn_feedforward`; what it applies depends on the step alone, so the
+    applied sequence replays as it played.
+
+    Args:
+        want: (T, 44) the plan's actuator lengths (rad or m).
+        feedforward: (T, 44) added to the hand actuators' commands.
+    """
+
+    def __init__(self, want: np.ndarray, feedforward: np.ndarray):
+        self.want = want
+        self.feedforward = feedforward
+        self.tracking_error = np.zeros_like(feedforward)
+        self.view = None
+
+    def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
+        if k == 0 or self.view is None:  # env.reset() may have recompiled the physics
+            from pandora_data.robot.sim import MjView
+
+            self.view = MjView(env)
+        a = np.array(a, dtype=np.float64)
+        a[:schema.ACTION_DIM - 1] += self.feedforward[k]
+        return a
+
+    def observe(self, k: int, env) -> None:
+        del env
+        self.tracking_error[k] = self.want[k] - self.view.lengths()

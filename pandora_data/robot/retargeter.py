@@ -10,6 +10,8 @@ The retarget stage (:mod:`pandora_data.stages.retarget`) runs these in order:
 3. :func:`correct`: closed-loop passes of :class:`~pandora_data.robot.expert.ClosedLoopExpert`
    in RoboPianist's physics with learnt feed-forward between them
    (:func:`pandora_data.robot.ilc.learn_feedforward`); the best pass is kept.
+4. :func:`learn_nominal`: open-loop replays of the kept plan with a feed-forward learnt the same
+   way (no feedback within a replay); the best is the episode's ``action.nominal``.
 """
 
 from __future__ import annotations
@@ -42,13 +44,15 @@ _ONSET_TIE = 0.01  # passes this close in note-onset F1 are ranked by per-step F
 
 @dataclass
 class Timings:
-    """Where the stage's time went (s), and the IK's work."""
+    """Where the stage's time went (s), and the IK's work (``nominal_s``: :func:`learn_nominal`,
+    its first replay included)."""
 
     ik_s: float = 0.0
     replay_s: float = 0.0
     online_s: float = 0.0
     ik_frames: int = 0
     ik_iters: int = 0
+    nominal_s: float = 0.0
 
 
 class Retargeter:
@@ -514,6 +518,107 @@ def _trouble(key_states: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.n
     for d in range(1, LOOKAHEAD_STEPS):
         window[d:] |= decide[:-d]
     return decide, ~window
+
+
+@dataclass
+class Nominal:
+    """The episode's nominal: the kept plan open loop, with a learnt feed-forward.
+
+    Attributes:
+        actions: (T, 45) the applied open-loop action (``action.nominal``).
+        key_states: (T, 88) its key activations after each step.
+        metrics: its replay metrics (:func:`~pandora_data.robot.env.episode_metrics`).
+        best_pass: which open-loop replay it is (0: the plan's IK action as it is).
+        history: per replay, its figures.
+    """
+
+    actions: np.ndarray
+    key_states: np.ndarray
+    metrics: dict
+    best_pass: int
+    history: list[dict] = field(default_factory=list)
+
+
+def better_nominal(m: dict, best: dict, first: dict, slack: float) -> bool:
+    """Whether an open-loop replay with metrics ``m`` makes a better nominal than ``best``.
+
+    Per-step F1 decides (the nominal is what the residual policy starts from, and a learnt
+    feed-forward mostly holds notes longer), among the replays whose note-onset F1 is no more
+    than ``slack`` below the plain plan's (``first``): it must not buy its held notes with the
+    onsets.
+    """
+    if m["onset_f1"] < first["onset_f1"] - slack:
+        return False
+    return (m["f1"], m["onset_f1"]) > (best["f1"], best["onset_f1"])
+
+
+def learn_nominal(rt: Retargeter, plan: ExpertPlan, log: Callable[[str], None] = print
+                  ) -> Nominal:
+    """The kept plan open loop, improved by iterative learning control between replays.
+
+    The plan's open-loop action misses its IK the same way every replay (servos too weak for
+    their loads, keys pushing the fingers and the wrist back), so each of
+    ``retarget.nominal_passes`` further replays adds ``nominal_gain`` times the last one's
+    tracking errors to the hand commands (:func:`~pandora_data.robot.ilc.learn_feedforward`,
+    where a hand presses, approaches or leaves a key). Nothing reacts within a replay: the
+    nominal stays an open-loop action, what a plan-and-track pipeline would play, and the
+    closed-loop expert's ``action`` minus it is still the closed-loop correction. The best
+    replay by :func:`better_nominal` is kept.
+
+    The first replay is RoboPianist's (``rt.replay``: its goal scores them all); the learning
+    replays play the same physics on a copy of the environment's MuJoCo data
+    (:class:`~pandora_data.robot.sim.MjView`, stepped as the environment steps: the stage's
+    tests replay the stored nominal in the environment to the same key states), at about half
+    the cost of an environment step.
+    """
+    from pandora_data.robot.action import _action_map
+    from pandora_data.robot.env import as_stored, episode_metrics
+    from pandora_data.robot.ilc import OpenLoopPlayer, learn_feedforward
+    from pandora_data.robot.sim import MjView
+
+    t0 = time.perf_counter()
+    cfg = rt.cfg
+    mat, lo, hi = _action_map(rt.ik.scene)
+    want = plan.ik.qpos @ mat.T
+    hands = slice(0, schema.ACTION_DIM - 1)
+    player = OpenLoopPlayer(want, np.zeros((len(plan.led), schema.ACTION_DIM - 1)))
+    rep = rt.replay(plan.actions, controller=player)
+    goal = rep.goal
+    first = best = Nominal(rep.actions, rep.key_states, rep.metrics, 0)
+    history = [_nominal_figures(rep.metrics, player.tracking_error)]
+    feedforward, error = player.feedforward, player.tracking_error
+    if cfg.nominal_passes:
+        rt.env.reset()
+        view = MjView(rt.env, copy=True)
+    for i in range(1, cfg.nominal_passes + 1):
+        feedforward = learn_feedforward(feedforward, error, plan.led, plan.guided,
+                                        cfg.nominal_gain)
+        actions = np.array(plan.actions[:len(goal)], dtype=np.float64)
+        actions[:, hands] = np.clip(actions[:, hands] + feedforward[:len(goal)], lo, hi)
+        actions = as_stored(actions)
+        error = np.zeros_like(feedforward)
+        keys = np.zeros((len(goal), schema.NUM_KEYS), dtype=bool)
+        view.load()
+        for k, a in enumerate(actions):
+            view.step(a)
+            error[k] = want[k] - view.lengths()
+            keys[k] = view.activation()
+        m = episode_metrics(keys, goal)
+        history.append(_nominal_figures(m, error))
+        if better_nominal(m, best.metrics, first.metrics, cfg.nominal_onset_slack):
+            best = Nominal(actions.astype(np.float32), keys, m, i)
+    best.history = history
+    rt.timings.nominal_s += time.perf_counter() - t0
+    log(f"retarget nominal: open-loop replay {best.best_pass} of {len(history)} kept, F1 "
+        f"{best.metrics['f1']:.3f}, onset F1 {best.metrics['onset_f1']:.3f} (the plan as it "
+        f"is: {first.metrics['f1']:.3f}, {first.metrics['onset_f1']:.3f})")
+    return best
+
+
+def _nominal_figures(m: dict, error: np.ndarray) -> dict:
+    # Radians and metres together: a figure to compare between replays, not a unit.
+    rms = float(np.sqrt(np.mean(error ** 2)))
+    return {**prf(m), "wrong": int(m["onsets_wrong"]), "tracking_error_rms": round(rms, 5)}
 
 
 def prf(m: dict) -> dict[str, float]:

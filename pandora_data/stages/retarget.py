@@ -11,8 +11,10 @@ Two actions per step:
 * ``action.nominal``: the expert plan open loop, before any closed-loop correction: the IK of the
   retargeted targets (pressing fingertips on their keys at the press depth, the others above the
   keys, the forearms planned against their servos) mapped to RoboPianist's action with the
-  servo-lag feed-forward (:func:`pandora_data.robot.retargeter.plan_expert`). The residual a
-  policy learns (``action - action.nominal``) is the closed-loop correction only.
+  servo-lag feed-forward (:func:`pandora_data.robot.retargeter.plan_expert`), plus a
+  feed-forward learnt over open-loop replays of it (``retarget.nominal_passes``,
+  :func:`pandora_data.robot.retargeter.learn_nominal`; nothing reacts within a replay). The
+  residual a policy learns (``action - action.nominal``) is the closed-loop correction only.
 * ``action``: the corrected expert, the action actually applied in the best closed-loop replay
   (:func:`pandora_data.robot.retargeter.correct`,
   :class:`~pandora_data.robot.expert.ClosedLoopExpert`); replayed open loop it reproduces that
@@ -51,7 +53,7 @@ from pandora_data.errors import StageError
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.runner import StageContext, StageSpec
 
-VERSION = 5  # bump when the stage's output changes for the same inputs and options
+VERSION = 6  # bump when the stage's output changes for the same inputs and options
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
@@ -113,6 +115,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     from pandora_data.robot.retargeter import (
         Retargeter,
         correct,
+        learn_nominal,
         plans,
         schedule_presses,
         spliced_plan,
@@ -128,10 +131,10 @@ def run(ctx: StageContext) -> dict[str, Any]:
     kept = correct(rt, candidates, tr["goal"], log=ctx.log,
                    splice=lambda cut: spliced_plan(rt, tr["fingertips"], sched, sustain, cut))
     plan = kept.plan
-    nominal_rep = rt.replay(plan.actions)  # the plan open loop: no closed-loop correction
-    report = _report(rt, sched, plan, kept, nominal_rep)
+    nominal = learn_nominal(rt, plan, log=ctx.log)  # open loop: no closed-loop correction
+    report = _report(rt, sched, plan, kept, nominal)
     report["human_fidelity"] = _fidelity(tr, plan, kept)
-    _write(ctx, tr, rt, plan, kept, nominal_rep, report)
+    _write(ctx, tr, rt, plan, kept, nominal, report)
     # CPU time, not wall time: the per-core speed, whatever else the machine runs.
     cpu = time.process_time() - cpu0
     report["timings"]["cpu_s"] = round(cpu, 2)
@@ -153,7 +156,7 @@ def _fidelity(tr: dict, plan, kept) -> dict[str, Any] | None:
                                              "ik": plan.ik.achieved}, tr["kof"], measured=measured)
 
 
-def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal_rep, report: dict) -> None:
+def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal, report: dict) -> None:
     """episode.parquet (the shard columns) and retarget_extra.parquet (per-step diagnostics)."""
     rep, res = kept.replay, plan.ik
     n = len(tr["goal"])
@@ -166,7 +169,7 @@ def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal_rep, report: dic
     ep["observation.fingertips_source"] = tr["source"]
     ep["observation.fingering"] = tr["fingering"]
     ep["action"] = kept.actions.astype(np.float32)
-    ep["action.nominal"] = plan.actions.astype(np.float32)
+    ep["action.nominal"] = nominal.actions.astype(np.float32)
     tables.write_table(ctx.wd.episode, {c: ep[c] for c in schema.EPISODE_COLUMNS},
                        meta={"schema_version": schema.SCHEMA_VERSION,
                              "fps": schema.CONTROL_RATE_HZ, "song": ctx.song.id,
@@ -181,12 +184,12 @@ def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal_rep, report: dic
         "sim_fingertips": rep.fingertips,
         "sim_joints": rep.joints,
         "key_states": rep.key_states,
-        "nominal_key_states": nominal_rep.key_states,
+        "nominal_key_states": nominal.key_states,
         "led_key_of_finger": plan.led.astype(np.int64),
     }, meta={"best_pass": kept.best_pass})
 
 
-def _report(rt, sched, plan, kept, nominal_rep) -> dict[str, Any]:
+def _report(rt, sched, plan, kept, nominal) -> dict[str, Any]:
     from pandora_data.robot.retargeter import max_spans, prf
 
     res, rep, tm = plan.ik, kept.replay, rt.timings
@@ -195,7 +198,9 @@ def _report(rt, sched, plan, kept, nominal_rep) -> dict[str, Any]:
     return {
         "frames": len(plan.targets),
         "replay": prf(rep.metrics),
-        "nominal_replay": prf(nominal_rep.metrics),
+        "nominal_replay": prf(nominal.metrics),
+        "nominal_pass": nominal.best_pass,
+        "nominal_passes": nominal.history,
         "ik_error_mm": _stats(err),
         "ik_error_press_mm": _stats(press_err),
         "ik_press_over_5mm": round(float((press_err > _FAR_MM).mean()), 4) if press_err.size
@@ -214,7 +219,7 @@ def _report(rt, sched, plan, kept, nominal_rep) -> dict[str, Any]:
         "onsets_hit": int(rep.metrics["onsets_hit"]),
         "onsets_wrong": int(rep.metrics["onsets_wrong"]),
         "timings": {"ik_s": round(tm.ik_s, 3), "replay_s": round(tm.replay_s, 3),
-                    "closed_loop_s": round(tm.online_s, 3),
+                    "closed_loop_s": round(tm.online_s, 3), "nominal_s": round(tm.nominal_s, 3),
                     "ik_frames_per_s": round(tm.ik_frames / tm.ik_s, 1) if tm.ik_s else None,
                     "replay_steps_per_s": round(rep.steps_per_s, 1)},
     }

@@ -85,6 +85,56 @@ def test_stage_writes_episode_and_report(song_dir):
     assert run_stage("retarget", ctx)["skipped"] is True
 
 
+def test_the_nominal_is_the_best_open_loop_replay_and_replays_as_reported(song_dir,
+                                                                           monkeypatch):
+    """The learnt nominal: each open-loop replay after the first tracks the plan better (the
+    feed-forward learnt from the last one's errors), the report's nominal figures are those of
+    the kept replay, and the stored ``action.nominal`` replays in RoboPianist to its key states
+    (the learning replays run on a copy of the physics; here the last is kept whatever it
+    scores, so the check is of one of those)."""
+    import pandora_data.robot.retargeter as retargeter
+    from pandora_data.robot.env import replay
+    from pandora_data.stages import retarget
+
+    monkeypatch.setattr(retargeter, "better_nominal", lambda m, best, first, slack: True)
+    options = {"retarget.correction_passes": 0, "retarget.held_plan": False,
+               "retarget.nominal_passes": 2}
+    ctx = StageContext(song=Song(id="scale", midi=str(song_dir.aligned_midi)), wd=song_dir,
+                       options=options)
+    report = run_stage("retarget", ctx)
+    history = report["nominal_passes"]
+    assert len(history) == 3
+    rms = [h["tracking_error_rms"] for h in history]
+    assert rms[1] < rms[0] and rms[2] < rms[0]
+    assert report["nominal_pass"] == 2
+    kept = history[2]
+    assert {k: kept[k] for k in report["nominal_replay"]} == report["nominal_replay"]
+    ep, _ = tables.read_table(song_dir.episode)
+    extra, _ = tables.read_table(retarget.extra_path(ctx))
+    again = replay(ep["action.nominal"], song_dir.aligned_midi)
+    assert np.array_equal(again.actions, ep["action.nominal"])
+    assert np.array_equal(again.key_states, extra["nominal_key_states"])
+    assert again.metrics["f1"] == pytest.approx(report["nominal_replay"]["f1"], abs=1e-4)
+
+    plain = StageContext(song=ctx.song, wd=song_dir,
+                         options={**options, "retarget.nominal_passes": 0})
+    report = run_stage("retarget", plain)
+    assert report["nominal_pass"] == 0 and len(report["nominal_passes"]) == 1
+    assert report["nominal_passes"][0]["tracking_error_rms"] == rms[0]
+
+
+def test_a_learnt_nominal_is_kept_on_per_step_f1_within_the_onset_slack():
+    from pandora_data.robot.retargeter import better_nominal
+
+    first = {"f1": 0.46, "onset_f1": 0.76}
+    assert better_nominal({"f1": 0.60, "onset_f1": 0.74}, first, first, 0.03)
+    assert not better_nominal({"f1": 0.60, "onset_f1": 0.72}, first, first, 0.03)  # onsets
+    assert not better_nominal({"f1": 0.45, "onset_f1": 0.80}, first, first, 0.03)
+    best = {"f1": 0.60, "onset_f1": 0.74}
+    assert better_nominal({"f1": 0.60, "onset_f1": 0.75}, best, first, 0.03)  # tie: onsets
+    assert not better_nominal({"f1": 0.59, "onset_f1": 0.76}, best, first, 0.03)
+
+
 def test_holds_the_ik_cannot_keep_are_let_go_and_counted(song_dir):
     # A tolerance below any IK residual: every hold past its first steps is let go.
     ctx = StageContext(song=Song(id="scale", midi=str(song_dir.aligned_midi)), wd=song_dir,

@@ -54,7 +54,7 @@ def test_eval_two_second_song_end_to_end(song, tmp_path: Path) -> None:
     chunks = row["timing"]["chunks"]
     assert chunks == int(np.ceil(row["steps"] / 8))  # receding horizon, Ta = 8 of Tp = 16
     md = (run / "eval" / "eval.md").read_text()
-    assert "| IK nominal |" in md and "| Residual DDIM policy |" in md
+    assert "| open-loop nominal |" in md and "| Residual DDIM policy |" in md
     assert md == markdown_table(out)
     if "rewards" in row:
         assert {"policy", "nominal"} <= set(row["rewards"])
