@@ -335,9 +335,14 @@ def _toml_str(s: str) -> str:
 # The lookahead's timing corrections (``lookahead_timing``, on in the stage's defaults) would
 # raise per-step F1 here too, but less than the CPU they cost: on 6 test chorales (2026-12-21)
 # 0.712 -> 0.729 (5 of 6 higher), onset F1 0.850 -> 0.844, for 41 % more CPU; so they are off.
+# The one pass starts from the feed-forward of the nominal learnt over open-loop replays of the
+# plan (``start_from_nominal``; four replays on a copy of the physics, about the same CPU): on 9
+# chorales (2026-12-22) per-step F1 0.691 -> 0.731 (all 9 higher), onset F1 0.848 -> 0.861 (6 of 9
+# higher), and the residual ``action - action.nominal`` is then the closed loop's feedback alone.
 CORPUS_RETARGET_OPTIONS = {"correction_passes": 0, "held_plan": False, "lookahead_release": False,
                            "jump_m": 1.0, "hold_tol_mm": 6.0, "joint_ki": 0.3,
-                           "lookahead_hold_down": True, "lookahead_timing": False}
+                           "lookahead_hold_down": True, "lookahead_timing": False,
+                           "start_from_nominal": True}
 
 
 def manifest_text(pieces: list[CorpusPiece], title: str) -> str:

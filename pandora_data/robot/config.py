@@ -147,6 +147,12 @@ class RetargetConfig:
             against 0.604 / 0.736 (1 over 8: 0.604 at the second, then 0.56-0.59).
         nominal_onset_slack: a learnt nominal is kept only while its note-onset F1 is no more
             than this below the plain plan's (its per-step F1 decides among those).
+        start_from_nominal: learn each plan's nominal before its first closed-loop pass and
+            start that pass (and the learning passes after it) from the nominal's feed-forward;
+            the residual ``action - action.nominal`` is then the feedback alone. Off: the
+            nominal is learnt for the kept plan after the passes. The corpus preset's one pass
+            on 9 chorales (2026-12-22): per-step F1 / onset F1 0.691 / 0.848 -> 0.731 / 0.861
+            (per-step F1 higher on all 9, onset F1 on 6). Not measured yet with the defaults.
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
@@ -184,6 +190,7 @@ class RetargetConfig:
     nominal_passes: int = 4
     nominal_gain: float = 0.5
     nominal_onset_slack: float = 0.03
+    start_from_nominal: bool = False
 
     def validate(self) -> None:
         """Raises ValueError naming the first option out of its range."""

@@ -239,6 +239,8 @@ class ExpertPlan:
             (``retarget.hold_tol_mm``; count of finger-steps).
         splice: for the spliced plan, the held plan's extra hold steps (finger-steps) it let go
             of and those it kept, for its pass's report.
+        nominal: its learnt open-loop nominal (:func:`learn_nominal`), where its first pass
+            started from that feed-forward (``retarget.start_from_nominal``), else None.
     """
 
     targets: np.ndarray
@@ -251,6 +253,7 @@ class ExpertPlan:
     name: str = "configured"
     holds_cut: int = 0
     splice: dict | None = None
+    nominal: Any = None
 
 
 def plan_expert(rt: Retargeter, fingertips: np.ndarray, sched: Schedule,
@@ -371,7 +374,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
         again = plan.splice is not None and plan.splice["splice_round"] < cfg.splice_rounds
         judged = splicing and (plan.name == "held" or again)
         stop = None if best is None or judged else top - _ONSET_TIE
-        rep, expert = _one_pass(rt, plan, goal, cmap, {}, None, None, None, history, log, stop)
+        if cfg.start_from_nominal:
+            plan = dataclasses.replace(plan, nominal=learn_nominal(rt, plan, log))
+        rep, expert = _one_pass(rt, plan, goal, cmap, {}, _start(plan), None, None, history, log,
+                                stop)
         firsts.append((plan, rep))
         if plan.splice:
             history[-1].update(plan.splice)
@@ -389,7 +395,9 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     plan = best.plan
     rep, expert = start
     memo = expert.memo  # the plan's online IK answers and MPC laws, for every pass
-    feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
+    feedforward = _start(plan)
+    if feedforward is None:
+        feedforward = np.zeros((len(plan.led), schema.ACTION_DIM - 1))
     stale = 0
     for i in range(cfg.correction_passes):
         if _perfect(rep.metrics) or stale >= cfg.patience:
@@ -412,6 +420,11 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
             stale += 1
     best.history = history
     return best
+
+
+def _start(plan: ExpertPlan) -> np.ndarray | None:
+    """The feed-forward a plan's first pass starts from: its learnt nominal's, or None."""
+    return None if plan.nominal is None else plan.nominal.feedforward
 
 
 def _spliced(configured: tuple, last: tuple, held: ExpertPlan, goal: np.ndarray,
@@ -529,6 +542,7 @@ class Nominal:
         key_states: (T, 88) its key activations after each step.
         metrics: its replay metrics (:func:`~pandora_data.robot.env.episode_metrics`).
         best_pass: which open-loop replay it is (0: the plan's IK action as it is).
+        feedforward: (T, 44) the feed-forward it adds to the plan's hand commands.
         history: per replay, its figures.
     """
 
@@ -536,6 +550,7 @@ class Nominal:
     key_states: np.ndarray
     metrics: dict
     best_pass: int
+    feedforward: np.ndarray
     history: list[dict] = field(default_factory=list)
 
 
@@ -584,7 +599,7 @@ def learn_nominal(rt: Retargeter, plan: ExpertPlan, log: Callable[[str], None] =
     player = OpenLoopPlayer(want, np.zeros((len(plan.led), schema.ACTION_DIM - 1)))
     rep = rt.replay(plan.actions, controller=player)
     goal = rep.goal
-    first = best = Nominal(rep.actions, rep.key_states, rep.metrics, 0)
+    first = best = Nominal(rep.actions, rep.key_states, rep.metrics, 0, player.feedforward)
     history = [_nominal_figures(rep.metrics, player.tracking_error)]
     feedforward, error = player.feedforward, player.tracking_error
     if cfg.nominal_passes:
@@ -606,7 +621,7 @@ def learn_nominal(rt: Retargeter, plan: ExpertPlan, log: Callable[[str], None] =
         m = episode_metrics(keys, goal)
         history.append(_nominal_figures(m, error))
         if better_nominal(m, best.metrics, first.metrics, cfg.nominal_onset_slack):
-            best = Nominal(actions.astype(np.float32), keys, m, i)
+            best = Nominal(actions.astype(np.float32), keys, m, i, feedforward)
     best.history = history
     rt.timings.nominal_s += time.perf_counter() - t0
     log(f"retarget nominal: open-loop replay {best.best_pass} of {len(history)} kept, F1 "

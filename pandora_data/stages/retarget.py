@@ -131,7 +131,9 @@ def run(ctx: StageContext) -> dict[str, Any]:
     kept = correct(rt, candidates, tr["goal"], log=ctx.log,
                    splice=lambda cut: spliced_plan(rt, tr["fingertips"], sched, sustain, cut))
     plan = kept.plan
-    nominal = learn_nominal(rt, plan, log=ctx.log)  # open loop: no closed-loop correction
+    # Open loop: no closed-loop correction (learnt before the plan's first pass where that
+    # pass started from it).
+    nominal = plan.nominal or learn_nominal(rt, plan, log=ctx.log)
     report = _report(rt, sched, plan, kept, nominal)
     report["human_fidelity"] = _fidelity(tr, plan, kept)
     _write(ctx, tr, rt, plan, kept, nominal, report)

@@ -123,6 +123,33 @@ def test_the_nominal_is_the_best_open_loop_replay_and_replays_as_reported(song_d
     assert report["nominal_passes"][0]["tracking_error_rms"] == rms[0]
 
 
+def test_a_pass_started_from_the_nominal_plays_its_feed_forward(song_dir, monkeypatch):
+    """With ``retarget.start_from_nominal`` the plan's nominal is learnt first and its first
+    closed-loop pass starts from that feed-forward; the episode's nominal is that one."""
+    import pandora_data.robot.retargeter as retargeter
+
+    monkeypatch.setattr(retargeter, "better_nominal", lambda m, best, first, slack: True)
+    given = []
+    one_pass = retargeter._one_pass
+
+    def spy(rt, plan, goal, cmap, memo, feedforward, *rest):
+        given.append((plan.nominal, feedforward))
+        return one_pass(rt, plan, goal, cmap, memo, feedforward, *rest)
+
+    monkeypatch.setattr(retargeter, "_one_pass", spy)
+    ctx = StageContext(song=Song(id="scale", midi=str(song_dir.aligned_midi)), wd=song_dir,
+                       options={"retarget.correction_passes": 0, "retarget.held_plan": False,
+                                "retarget.nominal_passes": 1,
+                                "retarget.start_from_nominal": True})
+    report = run_stage("retarget", ctx)
+    ((nominal, feedforward),) = given
+    assert nominal is not None and nominal.best_pass == 1
+    assert feedforward is nominal.feedforward and np.abs(feedforward).max() > 0
+    ep, _ = tables.read_table(song_dir.episode)
+    np.testing.assert_array_equal(ep["action.nominal"], nominal.actions)
+    assert report["nominal_pass"] == 1
+
+
 def test_a_learnt_nominal_is_kept_on_per_step_f1_within_the_onset_slack():
     from pandora_data.robot.retargeter import better_nominal
 
