@@ -349,6 +349,10 @@ def correct(rt: Retargeter, plans: list[ExpertPlan], goal: np.ndarray,
     first passes (:func:`~pandora_data.robot.plan.holds_to_cut`) gets a first pass too, and with
     ``retarget.splice_rounds`` > 1 so does each further splice of the last one.
 
+    With ``retarget.start_from_nominal`` each plan's nominal is learnt (:func:`learn_nominal`)
+    before its first pass, which starts from the nominal's feed-forward, as do the learning
+    passes; the kept plan carries its nominal (``ExpertPlan.nominal``).
+
     A pass that no later pass learns from (a later plan's first pass other than the held plan's
     where it is spliced, the last learning pass, the one that will exhaust the patience) stops
     as soon as its onset F1 can no longer come within ``_ONSET_TIE`` of the best so far
