@@ -152,7 +152,9 @@ class RetargetConfig:
             the residual ``action - action.nominal`` is then the feedback alone. Off: the
             nominal is learnt for the kept plan after the passes. The corpus preset's one pass
             on 9 chorales (2026-12-22): per-step F1 / onset F1 0.691 / 0.848 -> 0.731 / 0.861
-            (per-step F1 higher on all 9, onset F1 on 6). Not measured yet with the defaults.
+            (per-step F1 higher on all 9, onset F1 on 6). With the defaults nocturne's first pass
+            rises (0.595 / 0.865 -> 0.634 / 0.880) but its kept pass ends where it did (0.664 /
+            0.915 against 0.667 / 0.920) for 10 % more CPU: the learning passes learn one anyway.
     """
 
     press_depth_m: float = DEFAULT_PRESS_DEPTH_M
