@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from pandora_data import schema
-from pandora_data.metrics import ONSET_TOLERANCE_STEPS
+from pandora_data.metrics import ONSET_TOLERANCE_STEPS, robopianist_prf
 from pandora_data.robot.action import FOREARM_ACTIONS
 from pandora_data.robot.env import as_stored
 from pandora_data.robot.schedule import press_starts, step_before
@@ -545,10 +545,7 @@ class ClosedLoopExpert:
     def _step_f1(self, s: int, active: np.ndarray) -> float:
         """RoboPianist's F1 of step s's key states (1 where neither the goal nor the keys have
         anything down)."""
-        goal = self.goal[s]
-        tp = int(np.count_nonzero(active & goal))
-        wrong = int(np.count_nonzero(active != goal))  # false positives and negatives
-        return 2 * tp / (2 * tp + wrong) if tp or wrong else 1.0
+        return robopianist_prf(active[None], self.goal[s][None])["f1"]
 
     def _score(self, k: int, end: int, steps: list
                ) -> tuple[float, list[np.ndarray], set[int], set[int], bool, bool]:

@@ -5,7 +5,7 @@ held back by its key or a wrist pushed up by the keys under the other fingers mi
 same way every pass. :func:`learn_feedforward` adds what they missed last pass to the next
 pass's commands: between the corrected expert's closed-loop passes
 (:class:`~pandora_data.robot.expert.ClosedLoopExpert` ``feedforward``) and between the open-loop
-replays of the plan that make the episode's nominal (:class:`OpenLoopPlayer`,
+replays of the plan that make the episode's nominal (:class:`TrackingRecorder`,
 :func:`pandora_data.robot.retargeter.learn_nominal`).
 """
 
@@ -49,23 +49,18 @@ def learn_feedforward(feedforward: np.ndarray, error: np.ndarray, led: np.ndarra
     return feedforward + step
 
 
-class OpenLoopPlayer:
-    """The plan's action plus a fixed feed-forward, open loop (a
-    :func:`~pandora_data.robot.env.replay` ``controller`` that reads but never reacts).
-
-    It records each step's tracking error (planned minus measured hand actuator length after the
-    step) for :func:`learn_feedforward`; what it applies depends on the step alone, so the
-    applied sequence replays as it played.
+class TrackingRecorder:
+    """Records an open-loop replay's tracking errors (a :func:`~pandora_data.robot.env.replay`
+    ``controller`` that applies the planned action unchanged): the planned minus the measured
+    hand actuator lengths after each step, for :func:`learn_feedforward`.
 
     Args:
         want: (T, 44) the plan's actuator lengths (rad or m).
-        feedforward: (T, 44) added to the hand actuators' commands.
     """
 
-    def __init__(self, want: np.ndarray, feedforward: np.ndarray):
+    def __init__(self, want: np.ndarray):
         self.want = want
-        self.feedforward = feedforward
-        self.tracking_error = np.zeros_like(feedforward)
+        self.tracking_error = np.zeros_like(want)
         self.view = None
 
     def act(self, k: int, a: np.ndarray, env) -> np.ndarray:
@@ -73,8 +68,6 @@ class OpenLoopPlayer:
             from pandora_data.robot.sim import MjView
 
             self.view = MjView(env)
-        a = np.array(a, dtype=np.float64)
-        a[:schema.ACTION_DIM - 1] += self.feedforward[k]
         return a
 
     def observe(self, k: int, env) -> None:

@@ -592,7 +592,7 @@ def learn_nominal(rt: Retargeter, plan: ExpertPlan, log: Callable[[str], None] =
     """
     from pandora_data.robot.action import _action_map
     from pandora_data.robot.env import as_stored, episode_metrics
-    from pandora_data.robot.ilc import OpenLoopPlayer, learn_feedforward
+    from pandora_data.robot.ilc import TrackingRecorder, learn_feedforward
     from pandora_data.robot.sim import MjView
 
     t0 = time.perf_counter()
@@ -600,12 +600,12 @@ def learn_nominal(rt: Retargeter, plan: ExpertPlan, log: Callable[[str], None] =
     mat, lo, hi = _action_map(rt.ik.scene)
     want = plan.ik.qpos @ mat.T
     hands = slice(0, schema.ACTION_DIM - 1)
-    player = OpenLoopPlayer(want, np.zeros((len(plan.led), schema.ACTION_DIM - 1)))
-    rep = rt.replay(plan.actions, controller=player)
+    recorder = TrackingRecorder(want)
+    rep = rt.replay(plan.actions, controller=recorder)
     goal = rep.goal
-    first = best = Nominal(rep.actions, rep.key_states, rep.metrics, 0, player.feedforward)
-    history = [_nominal_figures(rep.metrics, player.tracking_error)]
-    feedforward, error = player.feedforward, player.tracking_error
+    feedforward, error = np.zeros_like(want), recorder.tracking_error
+    first = best = Nominal(rep.actions, rep.key_states, rep.metrics, 0, feedforward)
+    history = [_nominal_figures(rep.metrics, error)]
     if cfg.nominal_passes:
         rt.env.reset()
         view = MjView(rt.env, copy=True)
