@@ -86,7 +86,7 @@ def _options(max_height: int | None, model: Path | None, no_smooth: bool,
 
 def _select(target: str, midi: str | None, songs: list[str] | None):
     from pandora_data import manifest
-    from pandora_data.errors import PandoraError
+    from pandora_data.errors import PandoraError, choices_hint
 
     all_songs = manifest.load_any(target, midi)
     if not songs:
@@ -94,7 +94,8 @@ def _select(target: str, midi: str | None, songs: list[str] | None):
     known = {s.id for s in all_songs}
     missing = [s for s in songs if s not in known]
     if missing:
-        raise PandoraError(f"{target}: no song {missing[0]!r}; songs are: {', '.join(sorted(known))}")
+        raise PandoraError(f"{target}: no song {missing[0]!r}; "
+                           f"{choices_hint(missing[0], list(known))}")
     return [s for s in all_songs if s.id in songs]
 
 

@@ -28,3 +28,20 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, where: str = "") -> None:
         super().__init__(where)
         self.where = where
+
+
+_LIST_ALL_BELOW = 12  # up to this many choices an error lists them all; above, the closest few
+_CLOSEST = 5
+
+
+def choices_hint(name: str, choices: list[str], what: str = "songs") -> str:
+    """The ``choices`` to name in an error about an unknown ``name``: all of a short list, or
+    the few closest to ``name`` (and how many there are) for a long one, so the line stays one
+    readable line for a 350-song manifest."""
+    choices = sorted(choices)
+    if len(choices) <= _LIST_ALL_BELOW:
+        return f"{what} are: {', '.join(choices)}"
+    import difflib
+
+    close = difflib.get_close_matches(name, choices, n=_CLOSEST, cutoff=0.0)
+    return f"{len(choices)} {what}, the closest: {', '.join(close)}"

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pandora_data.errors import PandoraError
+from pandora_data.errors import PandoraError, choices_hint
 from pandora_data.metrics import onset_f1, robopianist_prf
 from pandora_data.workdir import write_json, write_text
 
@@ -293,8 +293,9 @@ def select_episodes(reader: Any, songs: Sequence[str] | None, split: str = ALL_S
     missing = [s for s in songs if s not in first and not is_midi_source(s)]
     if missing:
         where = "the dataset" if split == ALL_SPLITS else f"split {split!r}"
-        raise PandoraError(f"--songs: {', '.join(missing)} not in {where}; it has "
-                           f"{', '.join(first)} (or give a MIDI path/URL to plan it)")
+        raise PandoraError(f"--songs: {', '.join(missing)} not in {where}; its "
+                           f"{choices_hint(missing[0], list(first))} (or give a MIDI path/URL "
+                           "to plan it)")
     return [first[s] for s in songs if s in first]
 
 
