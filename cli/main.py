@@ -185,6 +185,9 @@ def train(
     ddim_steps: int = typer.Option(10, help="Default DDIM steps stored in the checkpoint."),
     prediction: str = typer.Option("sample", help="Model output: sample (x0, learns on CPU "
                                    "schedules) or epsilon (noise)."),
+    target_scaling: str = typer.Option("minmax", help="Residual targets normalised by their "
+                                       "range to [-1, 1] (minmax) or by mean and std "
+                                       "(standard)."),
     threads: int | None = typer.Option(None, help="torch CPU threads."),
     progress: bool = typer.Option(True, help="Show the progress bar."),
 ) -> None:
@@ -202,6 +205,11 @@ def train(
         raise PandoraError(f"--max-songs {max_songs}: give >= 1 (or leave it out for every song)")
     if prediction not in ("epsilon", "sample"):
         raise PandoraError(f"--prediction {prediction}: use epsilon or sample")
+    if target_scaling not in ("minmax", "standard"):
+        raise PandoraError(f"--target-scaling {target_scaling}: use minmax or standard")
+    if target_scaling == "standard" and no_residual:
+        raise PandoraError("--target-scaling standard is for residual targets; drop it or "
+                           "--no-residual")
     check_output(out, "--out", _RUN_MIN_FREE_MIB)
     if out.exists() and (out / "train_state.pt").exists() and not resume:
         raise PandoraError(f"--out {out} already holds a run; pass --resume or pick a new --out")
@@ -219,7 +227,8 @@ def train(
                       max_songs=max_songs)
     pcfg = PolicyConfig(down_dims=dims, residual=not no_residual,
                         use_fingertips=fingertips, use_nominal=nominal_cond,
-                        local_nominal=local_nominal, ddim_steps=ddim_steps, prediction=prediction)
+                        local_nominal=local_nominal, ddim_steps=ddim_steps, prediction=prediction,
+                        target_scaling=target_scaling)
     summary = run_train(cfg, pcfg, resume=resume, progress=progress)
     if summary["world_size"] > 1 and not _is_rank0():
         return

@@ -47,6 +47,9 @@ _RANGE_EPS = 1e-4  # below this min-max range a dimension is treated as constant
 _GOAL_RANGE = (0.0, 1.0)  # goal piano roll entries are on/off.
 DEFAULT_CACHE_FRAMES = 200_000  # above this many training frames, stream instead of caching.
 _SHUFFLE_BUFFER = 4096  # windows held by the streaming dataset's shuffle buffer.
+MINMAX = "minmax"
+STANDARD = "standard"
+TARGET_SCALINGS = (MINMAX, STANDARD)
 
 
 def open_shards(root: str | Path) -> Any:
@@ -109,6 +112,12 @@ class Normalizer:
         local_nominal: whether the denoiser also sees ``action.nominal`` of every step of the
             prediction window, step by step beside the chunk it denoises (:attr:`local_dim`
             channels; appended to the flattened conditioning, see :func:`pack_local`).
+        target_scaling: ``"minmax"`` maps the residual's training range to [-1, 1];
+            ``"standard"`` maps its mean and standard deviation to 0 and unit scale per
+            dimension (the ``"target"`` range is then mean -+ std), so that the data's scale
+            matches the unit noise of the diffusion schedule.
+        target_clip: bound of normalised targets (1 for min-max; the largest standardised
+            training value for ``"standard"``): DDIM clips its x0 estimates to it.
     """
 
     features: dict[str, FeatureRange]
@@ -116,6 +125,8 @@ class Normalizer:
     use_fingertips: bool = False
     use_nominal: bool = False
     local_nominal: bool = False
+    target_scaling: str = MINMAX
+    target_clip: float = 1.0
 
     @property
     def obs_dim(self) -> int:
@@ -159,6 +170,8 @@ class Normalizer:
             "use_fingertips": self.use_fingertips,
             "use_nominal": self.use_nominal,
             "local_nominal": self.local_nominal,
+            "target_scaling": self.target_scaling,
+            "target_clip": self.target_clip,
             "features": {k: v.to_json() for k, v in self.features.items()},
         }
 
@@ -167,7 +180,8 @@ class Normalizer:
         feats = {k: FeatureRange.from_json(v) for k, v in d["features"].items()}
         # Checkpoints from before the nominal conditioning have no "use_nominal".
         return cls(feats, bool(d["residual"]), bool(d["use_fingertips"]),
-                   bool(d.get("use_nominal", False)), bool(d.get("local_nominal", False)))
+                   bool(d.get("use_nominal", False)), bool(d.get("local_nominal", False)),
+                   str(d.get("target_scaling", MINMAX)), float(d.get("target_clip", 1.0)))
 
     def save(self, path: str | Path) -> None:
         from pandora_data.workdir import write_json
@@ -192,11 +206,29 @@ def _stats_range(stats: dict, name: str) -> FeatureRange:
     return FeatureRange(np.asarray(stats[name]["min"]), np.asarray(stats[name]["max"]))
 
 
+def _standard_range(targets: Sequence[np.ndarray]) -> tuple[FeatureRange, float]:
+    """The ``"target"`` range mean -+ std of ``targets`` (N_i, A) and the largest standardised
+    value (the sampler's clip), constant dimensions left out of the clip."""
+    y = np.concatenate(targets).astype(np.float64)
+    mean, std = y.mean(0), y.std(0)
+    rng = FeatureRange(mean - std, mean + std)
+    z = np.abs(rng.normalize(y.astype(np.float32)))
+    varying = 2 * std >= _RANGE_EPS
+    clip = float(z[:, varying].max()) if varying.any() else 1.0
+    return rng, max(clip, 1.0)
+
+
 def fit_normalizer(
     reader: Any, episodes: Sequence[int], residual: bool = True, use_fingertips: bool = False,
-    use_nominal: bool = False, local_nominal: bool = False,
+    use_nominal: bool = False, local_nominal: bool = False, target_scaling: str = MINMAX,
 ) -> Normalizer:
     """Builds the normaliser from the shard stats (and the training episodes for residuals)."""
+    if target_scaling not in TARGET_SCALINGS:
+        raise PandoraError(f"target scaling {target_scaling!r}: use one of "
+                           f"{', '.join(TARGET_SCALINGS)}")
+    if target_scaling == STANDARD and not residual:
+        raise PandoraError("standardised targets are for residual policies; absolute actions "
+                           "keep their min-max range (drop --target-scaling or --absolute)")
     stats = reader.stats
     feats = {
         STATE: _stats_range(stats, STATE),
@@ -209,7 +241,11 @@ def fit_normalizer(
         feats[FINGERTIPS] = _stats_range(stats, FINGERTIPS)
     if use_nominal or local_nominal:
         feats[NOMINAL] = _stats_range(stats, NOMINAL)
-    if residual:
+    clip = 1.0
+    if residual and target_scaling == STANDARD:
+        feats[TARGET], clip = _standard_range([raw_target(reader.episode(i), True)
+                                               for i in episodes])
+    elif residual:
         lo = np.full(ACTION_DIM, np.inf, dtype=np.float64)
         hi = np.full(ACTION_DIM, -np.inf, dtype=np.float64)
         for i in episodes:
@@ -218,7 +254,8 @@ def fit_normalizer(
         feats[TARGET] = FeatureRange(lo, hi)
     else:
         feats[TARGET] = _stats_range(stats, ACTION)
-    return Normalizer(feats, residual, use_fingertips, use_nominal, local_nominal)
+    return Normalizer(feats, residual, use_fingertips, use_nominal, local_nominal, target_scaling,
+                      clip)
 
 
 def split_episodes(

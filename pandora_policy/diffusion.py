@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 _COSINE_S = 0.008  # Nichol & Dhariwal's offset that keeps beta_0 from being too small.
 _MAX_BETA = 0.999  # diffusers' cap that avoids a singularity at t = T.
-_CLIP_SAMPLE = 1.0  # normalised targets live in [-1, 1].
+_CLIP_SAMPLE = 1.0  # min-max normalised targets live in [-1, 1] (standardised ones: see Normalizer).
 
 
 def cosine_alpha_bar(t: torch.Tensor | float) -> torch.Tensor:
@@ -112,9 +112,10 @@ class DDIMSampler:
     """
 
     def __init__(self, schedule: NoiseSchedule, num_inference_steps: int = 10, eta: float = 0.0,
-                 prediction: str = "epsilon"):
+                 prediction: str = "epsilon", clip: float = _CLIP_SAMPLE):
         check_prediction(prediction)
         self.prediction = prediction
+        self.clip = float(clip)
         k = int(num_inference_steps)
         if not 1 <= k <= schedule.num_steps:
             raise ValueError(f"DDIM steps must be in 1..{schedule.num_steps}, got {k}")
@@ -148,10 +149,9 @@ class DDIMSampler:
         """One DDIM update from step index ``i`` (0 = noisiest) given the model output ``eps``
         (predicted noise, or predicted x0 for sample prediction)."""
         if self.prediction == "sample":
-            x0 = eps.clamp(-_CLIP_SAMPLE, _CLIP_SAMPLE)
+            x0 = eps.clamp(-self.clip, self.clip)
         else:
-            x0 = ((x - self._sqrt_1m_ab[i] * eps) / self._sqrt_ab[i]).clamp(-_CLIP_SAMPLE,
-                                                                             _CLIP_SAMPLE)
+            x0 = ((x - self._sqrt_1m_ab[i] * eps) / self._sqrt_ab[i]).clamp(-self.clip, self.clip)
         # The noise direction re-derived from the clipped x0 (diffusers' use_clipped_model_output).
         eps = (x - self._sqrt_ab[i] * x0) / self._sqrt_1m_ab[i]
         out = self._sqrt_ab_prev[i] * x0 + self._dir[i] * eps

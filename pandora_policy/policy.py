@@ -22,7 +22,7 @@ from torch import nn
 from pandora_data.errors import PandoraError
 from pandora_data.schema import ACTION_DIM
 
-from .data import Horizons, Normalizer, pack_local
+from .data import MINMAX, Horizons, Normalizer, pack_local
 from .diffusion import DDIMSampler, NoiseSchedule, ddpm_loss
 from .unet import ConditionalUnet1D
 
@@ -72,6 +72,9 @@ class PolicyConfig:
     # generalises worse: unseen per-step F1 0.472 against 0.494 (5 songs), 0.495 against 0.507
     # (15 songs; README, "What to expect"). Off by default.
     local_nominal: bool = False
+    # How residual targets are normalised (:class:`pandora_policy.data.Normalizer`): "minmax" to
+    # [-1, 1], or "standard" (mean 0, unit std per dimension).
+    target_scaling: str = MINMAX
     action_dim: int = ACTION_DIM
     extra: dict = field(default_factory=dict)
 
@@ -102,6 +105,8 @@ class DiffusionPolicy(nn.Module):
             raise ValueError("normaliser and config disagree on residual targets")
         if normalizer.local_nominal != config.local_nominal:
             raise ValueError("normaliser and config disagree on the local nominal conditioning")
+        if normalizer.target_scaling != config.target_scaling:
+            raise ValueError("normaliser and config disagree on the target scaling")
         self.config = config
         self.normalizer = normalizer
         self.global_dim = config.n_obs * normalizer.obs_dim
@@ -163,7 +168,8 @@ class DiffusionPolicy(nn.Module):
             float(eta if eta is not None else self.config.ddim_eta),
         )
         if key not in self._samplers:
-            self._samplers[key] = DDIMSampler(self.schedule, *key, self.config.prediction)
+            self._samplers[key] = DDIMSampler(self.schedule, *key, self.config.prediction,
+                                              self.normalizer.target_clip)
         return self._samplers[key]
 
     @torch.inference_mode()

@@ -240,7 +240,8 @@ def _setup(cfg: TrainConfig, pcfg: PolicyConfig | None, resume: bool) -> _Sessio
     train_eps, val_eps = training_episodes(reader, cfg.split, cfg.val_fraction, cfg.seed,
                                            cfg.max_songs)
     norm = fit_normalizer(reader, train_eps, pcfg.residual, pcfg.use_fingertips,
-                          pcfg.use_nominal and pcfg.residual, pcfg.local_nominal)
+                          pcfg.use_nominal and pcfg.residual, pcfg.local_nominal,
+                          pcfg.target_scaling)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     policy = DiffusionPolicy(pcfg, norm).to(device)
     ema = EMA(policy, cfg.ema_decay, cfg.ema_power)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pandora_data.errors import PandoraError
 from pandora_policy.data import (
     FeatureRange,
     Horizons,
@@ -152,3 +153,27 @@ def test_streaming_yields_the_same_windows_as_the_cache(shards: Path) -> None:
     assert sorted(map(key, got)) == sorted(key(cached[i]) for i in range(len(cached)))
     ranks = [list(StreamingWindowDataset(reader, eps, norm, h, lengths, r, 2)) for r in (0, 1)]
     assert len(ranks[0]) == len(ranks[1]) == sum(lengths) // 2
+
+
+def test_standardised_residual_targets_have_zero_mean_unit_std_and_a_matching_clip(
+        shards: Path) -> None:
+    reader = open_shards(shards)
+    std = fit_normalizer(reader, [0, 1], target_scaling="standard")
+    y = np.concatenate([std.target_frames(reader.episode(i)) for i in (0, 1)])
+    live = y.std(0) > 1e-3  # the sustain residual is constant (0)
+    assert np.allclose(y.mean(0), 0.0, atol=1e-4)
+    assert np.allclose(y.std(0)[live], 1.0, atol=1e-3)
+    assert std.target_clip == pytest.approx(float(np.abs(y[:, live]).max()), rel=1e-5)
+    raw = (reader.episode(0)["action"] - reader.episode(0)["action.nominal"])
+    assert np.allclose(std.features["target"].unnormalize(std.target_frames(reader.episode(0))),
+                       raw, atol=1e-5)
+    back = Normalizer.from_json(std.to_json())
+    assert (back.target_scaling, back.target_clip) == ("standard", std.target_clip)
+    old = fit_normalizer(reader, [0, 1]).to_json()
+    del old["target_scaling"], old["target_clip"]  # a checkpoint from before the option
+    legacy = Normalizer.from_json(old)
+    assert (legacy.target_scaling, legacy.target_clip) == ("minmax", 1.0)
+    with pytest.raises(PandoraError, match="residual"):
+        fit_normalizer(reader, [0, 1], residual=False, target_scaling="standard")
+    with pytest.raises(PandoraError, match="minmax, standard"):
+        fit_normalizer(reader, [0, 1], target_scaling="zscore")

@@ -104,3 +104,15 @@ def test_one_ddim_step_with_exact_noise_lands_on_the_previous_marginal(predictio
     out = s.step(i, x_t, eps if prediction == "epsilon" else x0)
     want = abar[t_prev].sqrt() * x0 + (1 - abar[t_prev]).sqrt() * eps
     assert torch.allclose(out, want, atol=1e-9)
+
+
+def test_ddim_clips_the_x0_estimate_to_the_normalised_bound() -> None:
+    # Standardised targets reach several units; the default bound (min-max's 1) would cut them.
+    sched = NoiseSchedule.cosine(100)
+    x = torch.zeros(1, 16, 45, dtype=torch.float64)
+    x0 = torch.full_like(x, 3.0)
+    default = DDIMSampler(sched, 10, prediction="sample")
+    wide = DDIMSampler(sched, 10, prediction="sample", clip=5.0)
+    i = len(default.timesteps) - 1  # the last step lands on the x0 estimate itself
+    assert torch.allclose(default.step(i, x, x0), torch.ones_like(x))
+    assert torch.allclose(wide.step(i, x, x0), x0)
