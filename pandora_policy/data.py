@@ -228,7 +228,7 @@ def fit_normalizer(
                            f"{', '.join(TARGET_SCALINGS)}")
     if target_scaling == STANDARD and not residual:
         raise PandoraError("standardised targets are for residual policies; absolute actions "
-                           "keep their min-max range (drop --target-scaling or --absolute)")
+                           "keep their min-max range (drop --target-scaling or --no-residual)")
     stats = reader.stats
     feats = {
         STATE: _stats_range(stats, STATE),

@@ -73,7 +73,10 @@ class PolicyConfig:
     # (15 songs; README, "What to expect"). Off by default.
     local_nominal: bool = False
     # How residual targets are normalised (:class:`pandora_policy.data.Normalizer`): "minmax" to
-    # [-1, 1], or "standard" (mean 0, unit std per dimension).
+    # [-1, 1], or "standard" (mean 0, unit std per dimension: min-max leaves the residual at a std
+    # of about 0.1 against the diffusion noise's 1). Standard fits slightly better teacher-forced
+    # (unseen R^2 -0.03 -> +0.01) and plays the same: 5 chorales, 3000 steps, unseen per-step F1
+    # 0.500 against 0.503 (README, "Why a learnt residual loses to the nominal").
     target_scaling: str = MINMAX
     action_dim: int = ACTION_DIM
     extra: dict = field(default_factory=dict)
