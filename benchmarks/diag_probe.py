@@ -40,7 +40,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from diag_policy_fit import _HAND_ACTIONS, _probe_features  # noqa: E402
+from diag_policy_fit import _HAND_ACTIONS, _probe_features, _r2  # noqa: E402
+from diag_residual import _residual  # noqa: E402
 
 _FEATURE_SETS = ("base", "+piano", "+goal", "+piano+goal")
 _RIDGES = (1e-2, 1e-1)  # ridge strengths tried, relative to the number of samples
@@ -67,18 +68,6 @@ def features(frames: dict, which: str) -> np.ndarray:
     return np.hstack(parts)
 
 
-def residual(frames: dict) -> np.ndarray:
-    """(T, 44) the expert's residual over the hand actuators."""
-    return (frames["action"].astype(np.float64)
-            - frames["action.nominal"].astype(np.float64))[:, :_HAND_ACTIONS]
-
-
-def r2(pred: np.ndarray, true: np.ndarray) -> tuple[float, float]:
-    """R^2 against the episode's mean residual and against a zero residual (the nominal)."""
-    err = ((pred - true) ** 2).sum()
-    return 1.0 - err / ((true - true.mean(0)) ** 2).sum(), 1.0 - err / (true ** 2).sum()
-
-
 class _Standard:
     def __init__(self, x: np.ndarray) -> None:
         self.mean, self.std = x.mean(0), np.maximum(x.std(0), _STD_FLOOR)
@@ -87,12 +76,21 @@ class _Standard:
         return (x - self.mean) / self.std
 
 
-def ridge_probe(x: np.ndarray, y: np.ndarray, ridge: float):
-    """A ridge regression ``x -> y`` fitted on standardised ``x``; returns its predictor."""
-    st, ym = _Standard(x), y.mean(0)
-    xs = st(x)
-    w = np.linalg.solve(xs.T @ xs + ridge * len(xs) * np.eye(xs.shape[1]), xs.T @ (y - ym))
-    return lambda q: st(q) @ w + ym
+class RidgeProbe:
+    """A ridge regression ``x -> y`` fitted on standardised ``x``, called on new ``x``.
+
+    A plain object (not a closure) so that ``--play`` hands the fitted probe to its rollout
+    workers instead of the training data.
+    """
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, ridge: float) -> None:
+        self.standard, self.mean = _Standard(x), y.mean(0)
+        xs = self.standard(x)
+        self.weights = np.linalg.solve(xs.T @ xs + ridge * len(xs) * np.eye(xs.shape[1]),
+                                       xs.T @ (y - self.mean))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.standard(x) @ self.weights + self.mean
 
 
 def mlp_probe(x: np.ndarray, y: np.ndarray):
@@ -123,16 +121,15 @@ def mlp_probe(x: np.ndarray, y: np.ndarray):
     return predict
 
 
-def _play(job: tuple[str, int, tuple[np.ndarray, np.ndarray] | None]) -> tuple[str, dict]:
-    """Plays episode ``i`` with the nominal plus the probe fitted on ``data`` (None: nominal)."""
+def _play(job: tuple[str, int, RidgeProbe | None]) -> tuple[str, dict]:
+    """Plays episode ``i`` with the nominal plus ``predict`` of each step (None: the nominal)."""
     from pandora_policy.data import STATE, open_shards
     from pandora_policy.env import SongEnv, episode_midi
     from pandora_policy.evaluate import metrics_of
 
-    dataset, i, data = job
+    dataset, i, predict = job
     reader = open_shards(dataset)
     nominal = reader.episode(i)["action.nominal"].astype(np.float64)
-    predict = None if data is None else ridge_probe(*data, _PLAY_RIDGE)
     with tempfile.TemporaryDirectory() as tmp:
         env = SongEnv(episode_midi(reader.episode_meta(i), tmp))
         obs = env.reset()
@@ -169,6 +166,7 @@ def main() -> None:
     reader = open_shards(args.dataset)
     train_all, unseen = reader.split_episodes("train"), reader.split_episodes(args.split)
     frames = {i: reader.episode(i) for i in train_all + unseen}
+    res = {i: _residual(f) for i, f in frames.items()}
     sizes = sorted({min(int(n), len(train_all)) for n in args.songs.split(",") if n.strip()})
     print(f"{len(train_all)} train and {len(unseen)} {args.split!r} episodes; mean R^2 on the "
           f"{args.split} episodes (vs their mean / vs zero, i.e. the nominal)")
@@ -177,24 +175,23 @@ def main() -> None:
     for n in sizes:
         train = first_songs(reader, train_all, n)
         for which in _FEATURE_SETS:
-            x = np.vstack([features(frames[i], which) for i in train])
-            y = np.vstack([residual(frames[i]) for i in train])
-            probes = {f"ridge {lam:g}": ridge_probe(x, y, lam) for lam in _RIDGES}
+            feats = {i: features(frames[i], which) for i in train + unseen}
+            x = np.vstack([feats[i] for i in train])
+            y = np.vstack([res[i] for i in train])
+            probes = {f"ridge {lam:g}": RidgeProbe(x, y, lam) for lam in _RIDGES}
             if args.mlp:
                 probes["mlp"] = mlp_probe(x, y)
             for name, predict in probes.items():
-                fit = np.mean([r2(predict(features(frames[i], which)), residual(frames[i]))[0]
-                               for i in train])
-                scores = np.array([r2(predict(features(frames[i], which)), residual(frames[i]))
-                                   for i in unseen])
+                fit = np.mean([_r2(predict(feats[i]), res[i])[0] for i in train])
+                scores = np.array([_r2(predict(feats[i]), res[i]) for i in unseen])
                 print(f"| {n} | {which} | {name} | {fit:.3f} | {scores[:, 0].mean():.3f} / "
                       f"{scores[:, 1].mean():.3f} |", flush=True)
     if not args.play:
         return
     train = first_songs(reader, train_all, sizes[-1])
-    data = (np.vstack([features(frames[i], "base") for i in train]),
-            np.vstack([residual(frames[i]) for i in train]))
-    jobs = [(str(args.dataset), i, d) for i in unseen for d in (None, data)]
+    probe = RidgeProbe(np.vstack([features(frames[i], "base") for i in train]),
+                       np.vstack([res[i] for i in train]), _PLAY_RIDGE)
+    jobs = [(str(args.dataset), i, p) for i in unseen for p in (None, probe)]
     with ProcessPoolExecutor(max(1, args.jobs)) as pool:
         played = list(pool.map(_play, jobs))
     print(f"\nclosed loop on the {args.split} episodes, the base ridge probe ({_PLAY_RIDGE:g}) of "
