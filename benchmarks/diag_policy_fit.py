@@ -47,6 +47,14 @@ def _residual(frames: dict) -> np.ndarray:
     return (frames["action"] - frames["action.nominal"])[:, :_HAND_ACTIONS].astype(np.float64)
 
 
+def fit_probe(reader, episodes, residual=_residual) -> np.ndarray:
+    """The ridge probe's weights (F, 44), fitted on ``episodes``: ``_probe_features @ w``
+    predicts ``residual`` (the 44 hand actuators' residual of an episode's frames)."""
+    x = np.vstack([_probe_features(reader.episode(i)) for i in episodes])
+    y = np.vstack([residual(reader.episode(i)) for i in episodes])
+    return np.linalg.solve(x.T @ x + _RIDGE * len(x) * np.eye(x.shape[1]), x.T @ y)
+
+
 def _r2(pred: np.ndarray, true: np.ndarray) -> tuple[float, float]:
     res = ((pred - true) ** 2).sum()
     return (1.0 - res / ((true - true.mean(0)) ** 2).sum(), 1.0 - res / (true ** 2).sum())
@@ -73,10 +81,7 @@ def main() -> None:
     h = policy.config.horizons
     target = policy.normalizer.features["target"]
     reader = open_shards(args.dataset)
-    train = list(reader.split_episodes("train"))
-    x = np.vstack([_probe_features(reader.episode(i)) for i in train])
-    y = np.vstack([_residual(reader.episode(i)) for i in train])
-    w = np.linalg.solve(x.T @ x + _RIDGE * len(x) * np.eye(x.shape[1]), x.T @ y)
+    w = fit_probe(reader, reader.split_episodes("train"))
     gen = torch.Generator().manual_seed(args.seed)
     ids = reader.song_ids()
     print("episode | split | policy R2 (vs mean / vs zero) | linear probe R2 (vs mean / vs zero)")

@@ -39,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from diag_policy_fit import _HAND_ACTIONS, _RIDGE, _probe_features  # noqa: E402
+from diag_policy_fit import _HAND_ACTIONS, _probe_features, fit_probe  # noqa: E402
 
 _DEFAULT_VARIANTS = ("nominal", "expert", "jitter=1e-6", "jitter=1e-3", "scale=0.5", "lag=1",
                      "lead=1", "smooth=3", "only=fingers", "only=arm", "probe=1", "probe=0.5", "probe=0.25")
@@ -145,10 +145,7 @@ def main() -> None:
     eps = reader.split_episodes(args.split)
     weights = None
     if any(v.startswith("probe") for v in variants):
-        train = reader.split_episodes("train")
-        x = np.vstack([_probe_features(reader.episode(i)) for i in train])
-        y = np.vstack([_residual(reader.episode(i)) for i in train])
-        weights = np.linalg.solve(x.T @ x + _RIDGE * len(x) * np.eye(x.shape[1]), x.T @ y)
+        weights = fit_probe(reader, reader.split_episodes("train"), _residual)
     res = [_residual(reader.episode(i)) for i in eps]
     step = [np.diff(reader.episode(i)["action.nominal"][:, :_HAND_ACTIONS], axis=0) for i in eps]
     rms = np.sqrt(np.mean(np.concatenate(res) ** 2))
