@@ -1,16 +1,19 @@
-"""Where a retargeted episode loses key-down time against its goal (one song's work dir).
+"""Where retargeted episodes lose key-down time against their goal (song folders of a work dir).
 
-Reads ``trajectory.parquet`` (the goal) and ``retarget_extra.parquet`` (the kept pass's key states
-and the commanded press schedule) and prints the key-down coverage of the goal, the goal-on steps
-lost by cause (not commanded: the schedule cut the hold, e.g. for a leap; commanded but the key
-up: the physics), notes never pressed, and the histograms of key-down start/end minus goal
-start/end (control steps).
+Reads each song's ``trajectory.parquet`` (the goal, the fingering) and ``retarget_extra.parquet``
+(the kept pass's and the nominal's key states, the kept plan's press schedule) and prints, for the
+expert and the nominal, the goal-on steps by cause (:func:`pandora_data.metrics.coverage_losses`,
+the breakdown the retarget stage reports as ``coverage_causes``; computed here from the files, so
+it also reads work dirs built before the stage reported it), per song and their mean; with
+``--timing``, also each song's histograms of key-down start/end minus goal start/end (steps).
 
-    .venv/bin/python benchmarks/diag_keydown.py WORKDIR/SONG
+    .venv/bin/python benchmarks/diag_keydown.py WORKDIR/SONG [WORKDIR/SONG ...] [--timing]
+    .venv/bin/python benchmarks/diag_keydown.py WORKDIR [--timing]   # every finished song
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections import Counter
 from pathlib import Path
@@ -22,29 +25,37 @@ import numpy as np  # noqa: E402
 from pandora_data import metrics, tables  # noqa: E402
 from pandora_data.schema import NUM_KEYS  # noqa: E402
 
+_EXTRA = "retarget_extra.parquet"
+# Short column heads for the causes, in metrics.COVERAGE_CAUSES order.
+_HEADS = ("down", "unfing", "unplan", "p_letgo", "p_gap", "k_miss", "k_late", "k_letgo", "k_bounce")
+
 
 def _runs(on: np.ndarray) -> list[tuple[int, int]]:
     d = np.diff(np.concatenate([[0], on.astype(int), [0]]))
     return list(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0], strict=True))
 
 
-def main(song_dir: Path) -> None:
-    extra, _ = tables.read_table(song_dir / "retarget_extra.parquet")
+def causes(song_dir: Path) -> dict[str, dict[str, float]]:
+    """{"expert" | "nominal": coverage_losses(...)} of one finished song folder."""
+    extra, _ = tables.read_table(song_dir / _EXTRA)
+    traj, _ = tables.read_table(song_dir / "trajectory.parquet")
+    n = len(extra["key_states"])
+    goal = np.asarray(traj["goal"])[:n]
+    kof = np.where(np.asarray(traj["fingering"])[:n] > 0, np.asarray(traj["key_of_finger"])[:n],
+                   -1)
+    fingered = metrics.schedule_keys(kof)
+    planned = metrics.schedule_keys(np.asarray(extra["led_key_of_finger"])[:n])
+    return {name: metrics.coverage_losses(np.asarray(extra[col]), goal, fingered, planned)
+            for name, col in (("expert", "key_states"), ("nominal", "nominal_key_states"))}
+
+
+def timing(song_dir: Path) -> None:
+    """Key-down start/end minus goal start/end histograms, and notes never pressed."""
+    extra, _ = tables.read_table(song_dir / _EXTRA)
     traj, _ = tables.read_table(song_dir / "trajectory.parquet")
     keys = np.asarray(extra["key_states"]).astype(bool)
     n = len(keys)
     goal = np.asarray(traj["goal"])[:n, :NUM_KEYS] > 0.5
-    print(f"{song_dir.name}: {n} steps, coverage {metrics.coverage(keys, goal):.3f}, "
-          f"key-down steps off the goal {(keys & ~goal).sum()}")
-    lost = goal & ~keys
-    if "led_key_of_finger" in extra:
-        led = np.asarray(extra["led_key_of_finger"])
-        cmd = np.zeros_like(goal)
-        for f in range(led.shape[1]):
-            m = led[:, f] >= 0
-            cmd[np.nonzero(m)[0], led[m, f]] = True
-        print(f"  goal-on steps lost {lost.sum()}: not commanded {(lost & ~cmd).sum()}, "
-              f"commanded but the key up {(lost & cmd).sum()}")
     never, starts, ends = 0, Counter(), Counter()
     for key in range(NUM_KEYS):
         for s, e in _runs(goal[:, key]):
@@ -60,12 +71,36 @@ def main(song_dir: Path) -> None:
                 b += 1
             starts[int(a - s)] += 1
             ends[int(b + 1 - e)] += 1
-    print(f"  notes never pressed {never}")
-    print(f"  key-down start - goal start: {dict(sorted(starts.items()))}")
-    print(f"  key-down end - goal end: {dict(sorted(ends.items()))}")
+    print(f"  {song_dir.name}: notes never pressed {never}; key-down start - goal start "
+          f"{dict(sorted(starts.items()))}; key-down end - goal end {dict(sorted(ends.items()))}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("paths", type=Path, nargs="+", help="song folders, or a work dir")
+    ap.add_argument("--timing", action="store_true", help="also the start/end histograms")
+    args = ap.parse_args()
+    songs = []
+    for p in args.paths:
+        songs += [p] if (p / _EXTRA).exists() else sorted(d.parent for d in p.glob(f"*/{_EXTRA}"))
+    if not songs:
+        sys.exit("diag_keydown.py: no song folder with retarget_extra.parquet among "
+                 f"{', '.join(map(str, args.paths))}; run the retarget stage first")
+    rows = {"expert": [], "nominal": []}
+    print(f"{'song':<28} {'who':<8} " + " ".join(f"{h:>8}" for h in _HEADS))
+    for d in songs:
+        for who, c in causes(d).items():
+            rows[who].append([c[k] for k in metrics.COVERAGE_CAUSES])
+            print(f"{d.name:<28} {who:<8} " + " ".join(f"{v:8.3f}" for v in rows[who][-1]))
+    if len(songs) > 1:
+        for who, r in rows.items():
+            mean = np.mean(r, axis=0)
+            print(f"{'mean of ' + str(len(songs)):<28} {who:<8} "
+                  + " ".join(f"{v:8.3f}" for v in mean))
+    if args.timing:
+        for d in songs:
+            timing(d)
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or not (Path(sys.argv[1]) / "retarget_extra.parquet").exists():
-        sys.exit("usage: diag_keydown.py WORKDIR/SONG (a song folder the retarget stage finished)")
-    main(Path(sys.argv[1]))
+    main()

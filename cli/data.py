@@ -284,6 +284,15 @@ def _check_dataset_dir(path: Path) -> None:
                            "meta/info.json)")
 
 
+def _lost(causes: dict[str, float] | None) -> str:
+    """The goal's key-down time the plan did not command / the physics did not follow."""
+    if not causes:
+        return "-"  # shards built before the retarget stage reported the causes
+    plan = sum(v for k, v in causes.items() if k.startswith(("un", "plan_")))
+    physics = sum(v for k, v in causes.items() if k.startswith("key_"))
+    return f"{plan:.3f} / {physics:.3f}"
+
+
 @app.command()
 def info(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder.")],
          as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
@@ -301,14 +310,16 @@ def info(shards_dir: Annotated[Path, typer.Argument(help="Shard dataset folder."
         from rich.table import Table
 
         t = Table(title=escape(str(shards_dir)))
-        for c in ("song", "split", "frames", "duration (s)", "expert F1 / onset F1 / coverage"):
+        for c in ("song", "split", "frames", "duration (s)", "expert F1 / onset F1 / coverage",
+                  "key-down lost: plan / physics"):
             t.add_column(c)
         for s in d["songs"]:
             rep = s.get("replay") or {}
             figs = " / ".join(f"{rep[k]:.3f}" if k in rep else "-"
                               for k in ("f1", "onset_f1", "coverage"))
             t.add_row(escape(str(s["id"])), escape(str(s.get("split") or "-")), str(s["frames"]),
-                      f"{s['duration_s']:.1f}", figs)
+                      f"{s['duration_s']:.1f}", figs,
+                      _lost((s.get("coverage_causes") or {}).get("replay")))
         console.print(t)
         say(f"{d['total_frames']} frames, {d['duration_s']:.1f} s")
         for f in d["features"]:

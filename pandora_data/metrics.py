@@ -160,3 +160,89 @@ def coverage(key_states: np.ndarray, goals: np.ndarray) -> float:
         raise ValueError(f"key_states has {len(pred)} steps, goals {len(true)}")
     on = int(true.sum())
     return float((pred & true).sum() / on) if on else 1.0
+
+
+# Where a goal-on (step, key) pair's key-down time went, in the order :func:`coverage_losses`
+# assigns them: the key down (the coverage), then what the plan did not command, then what
+# the physics did not follow.
+COVERAGE_CAUSES = (
+    "down",          # the key is down: the coverage itself
+    "unfingered",    # no finger of the fingering or the plan ever takes the note
+    "unplanned",     # the fingering takes it, the plan never presses it (dropped as unreachable)
+    "plan_let_go",   # the plan's press of the note has ended (release timing, a hold cut)
+    "plan_gap",      # the plan presses the note later, or again, but not at this step
+    "key_missed",    # commanded, but the key never goes down during the note
+    "key_late",      # commanded, the key not down yet (the press still travelling)
+    "key_let_go",    # commanded, the key already back up for the rest of the note
+    "key_bounced",   # commanded, the key up between two of its down steps
+)
+
+
+def schedule_keys(key_of_finger: np.ndarray) -> np.ndarray:
+    """(T, 10) key index per finger (-1: none) -> (T, 88) bool, the keys some finger takes."""
+    kof = np.asarray(key_of_finger)
+    out = np.zeros((len(kof), NUM_KEYS), dtype=bool)
+    t, f = np.nonzero(kof >= 0)
+    out[t, kof[t, f]] = True
+    return out
+
+
+def coverage_losses(key_states: np.ndarray, goals: np.ndarray, fingered: np.ndarray,
+                    planned: np.ndarray) -> dict[str, float]:
+    """Where the goal's key-down time goes: each goal-on (step, key) pair by its cause.
+
+    A goal note is a run of goal-on steps of one key. A pair with the key down counts as
+    ``down`` (a key still travelling back up after the plan let go included: it sounds).
+    One with the key up is the plan's where the plan does not command that key at that step
+    (``unfingered`` / ``unplanned`` where it commands it at no step of the note, else
+    ``plan_let_go`` after the note's last commanded step and ``plan_gap`` before or between),
+    and the physics' where it does (``key_missed`` if the key never goes down during the note,
+    else ``key_late`` / ``key_let_go`` / ``key_bounced``: before its first, after its last, or
+    between down steps).
+
+    Args:
+        key_states: (T, 88) key activations after each step.
+        goals: (T, 88) or (T, 89) goal keys per step (the sustain column is ignored).
+        fingered: (T, 88) bool, the keys the fingering gives a finger at each step.
+        planned: (T, 88) bool, the keys the plan's press schedule commands at each step.
+
+    Returns:
+        {cause: fraction of the goal-on pairs} for every :data:`COVERAGE_CAUSES` (summing to 1;
+        all 0 but ``down`` = 1.0 when the goal has no key on).
+    """
+    pred, true = _keys(key_states), _keys(goals)
+    fingered, planned = np.asarray(fingered, dtype=bool), np.asarray(planned, dtype=bool)
+    if not len(pred) == len(true) == len(fingered) == len(planned):
+        raise ValueError(f"key_states, goals, fingered and planned have {len(pred)}, "
+                         f"{len(true)}, {len(fingered)} and {len(planned)} steps")
+    counts = dict.fromkeys(COVERAGE_CAUSES, 0)
+    on = int(true.sum())
+    if not on:
+        return {c: float(c == "down") for c in COVERAGE_CAUSES}
+    edges = np.diff(np.vstack([np.zeros((1, NUM_KEYS), np.int8), true.astype(np.int8),
+                               np.zeros((1, NUM_KEYS), np.int8)]), axis=0)
+    for key in np.flatnonzero(true.any(axis=0)):
+        for s, e in zip(np.flatnonzero(edges[:, key] == 1), np.flatnonzero(edges[:, key] == -1),
+                        strict=True):
+            down, plan = pred[s:e, key], planned[s:e, key]
+            counts["down"] += int(down.sum())
+            up_plan = ~down & ~plan  # up, and the plan not commanding the key
+            if not plan.any():
+                cause = "unplanned" if fingered[s:e, key].any() else "unfingered"
+                counts[cause] += int(up_plan.sum())
+            else:
+                steps = np.flatnonzero(up_plan)
+                late = steps > np.flatnonzero(plan)[-1]
+                counts["plan_let_go"] += int(late.sum())
+                counts["plan_gap"] += int((~late).sum())
+            steps = np.flatnonzero(~down & plan)  # up while commanded
+            if not len(steps):
+                continue
+            if not down.any():
+                counts["key_missed"] += len(steps)
+                continue
+            first, last = np.flatnonzero(down)[[0, -1]]
+            counts["key_late"] += int((steps < first).sum())
+            counts["key_let_go"] += int((steps > last).sum())
+            counts["key_bounced"] += int(((steps > first) & (steps < last)).sum())
+    return {c: round(n / on, 4) for c, n in counts.items()}

@@ -398,9 +398,10 @@ def info(root: Path | str) -> dict:
         songs.append({"id": m["song_id"], "episode_index": i, "frames": m["length"],
                       "duration_s": round(m["length"] / r.fps, 3), "task": m["tasks"][0],
                       "split": m.get("split"),
-                      # The retarget stage's replay figures (P/R/F1, onset F1, coverage).
+                      # The retarget stage's replay figures (P/R/F1, onset F1, coverage) and
+                      # where the goal's key-down time went.
                       **{k: ((m.get("meta") or {}).get("episode") or {}).get(k)
-                         for k in ("replay", "nominal_replay")}})
+                         for k in ("replay", "nominal_replay", "coverage_causes")}})
     data_files = sorted({str(r.data_file(i).relative_to(r.root)) for i in range(r.num_episodes)})
     size = sum((r.root / p).stat().st_size for p in data_files if (r.root / p).exists())
     out = {

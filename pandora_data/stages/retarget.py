@@ -36,7 +36,9 @@ from each pass's tracking errors; the kept pass is chosen by note-onset F1, then
 
 The report gives, for the kept pass (``replay``) and the nominal (``nominal_replay``),
 RoboPianist's per-step precision/recall/F1, note-onset F1 and the key-down ``coverage`` of the
-goal (:mod:`pandora_data.metrics`).
+goal (:mod:`pandora_data.metrics`), and in ``coverage_causes`` where the rest of the goal's
+key-down time goes (not fingered, not planned, let go by the plan, not followed by the physics:
+:func:`pandora_data.metrics.coverage_losses`).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ from pandora_data.errors import StageError
 from pandora_data.robot.config import RetargetConfig
 from pandora_data.runner import StageContext, StageSpec
 
-VERSION = 6  # bump when the stage's output changes for the same inputs and options
+VERSION = 7  # bump when the stage's output changes for the same inputs and options
 _FAR_MM = 5.0  # an IK error above this on a pressing finger: the target is out of reach
 EXTRA_NAME = "retarget_extra.parquet"
 _TRAJECTORY_COLUMNS = ("goal", "fingertips", "fingering", "key_of_finger")
@@ -135,6 +137,7 @@ def run(ctx: StageContext) -> dict[str, Any]:
     # pass started from it).
     nominal = plan.nominal or learn_nominal(rt, plan, log=ctx.log)
     report = _report(rt, sched, plan, kept, nominal)
+    report["coverage_causes"] = _coverage_causes(tr, plan, kept, nominal)
     report["human_fidelity"] = _fidelity(tr, plan, kept)
     _write(ctx, tr, rt, plan, kept, nominal, report)
     # CPU time, not wall time: the per-core speed, whatever else the machine runs.
@@ -158,6 +161,20 @@ def _fidelity(tr: dict, plan, kept) -> dict[str, Any] | None:
                                              "ik": plan.ik.achieved}, tr["kof"], measured=measured)
 
 
+def _coverage_causes(tr: dict, plan, kept, nominal) -> dict[str, dict[str, float]]:
+    """Where the goal's key-down time goes, for the kept pass and the nominal
+    (:func:`pandora_data.metrics.coverage_losses`: the fingering, the kept plan's press
+    schedule, the physics)."""
+    from pandora_data.metrics import coverage_losses, schedule_keys
+
+    goal = kept.replay.goal
+    n = len(goal)
+    fingered, planned = schedule_keys(tr["kof"][:n]), schedule_keys(plan.led[:n])
+    return {name: coverage_losses(keys[:n], goal, fingered, planned)
+            for name, keys in (("replay", kept.replay.key_states),
+                               ("nominal_replay", nominal.key_states))}
+
+
 def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal, report: dict) -> None:
     """episode.parquet (the shard columns) and retarget_extra.parquet (per-step diagnostics)."""
     rep, res = kept.replay, plan.ik
@@ -176,7 +193,8 @@ def _write(ctx: StageContext, tr: dict, rt, plan, kept, nominal, report: dict) -
                        meta={"schema_version": schema.SCHEMA_VERSION,
                              "fps": schema.CONTROL_RATE_HZ, "song": ctx.song.id,
                              "replay": report["replay"],
-                             "nominal_replay": report["nominal_replay"]})
+                             "nominal_replay": report["nominal_replay"],
+                             "coverage_causes": report["coverage_causes"]})
     tables.write_table(extra_path(ctx), {
         "frame_index": np.arange(n, dtype=np.int64),
         "targets": plan.targets.astype(np.float32),

@@ -50,3 +50,30 @@ def test_console_scripts_exist() -> None:
         assert p.exists(), f"{exe} console script is not installed; run make setup"
     out = subprocess.run([str(bindir / "pandora-data"), "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "build" in out.stdout
+
+
+def test_info_lists_each_songs_figures_and_where_key_down_time_went(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    from cli import common
+    from pandora_data import shards
+    from pandora_data.metrics import COVERAGE_CAUSES
+    from pandora_data.schema import EpisodeMeta
+    from tests.data.test_shards import make_episode
+
+    causes = dict(zip(COVERAGE_CAUSES, (0.6, 0.0, 0.05, 0.2, 0.0, 0.1, 0.02, 0.03, 0.0),
+                      strict=True))
+    figures = {"replay": {"f1": 0.75, "onset_f1": 0.875, "coverage": 0.6},
+               "coverage_causes": {"replay": causes, "nominal_replay": causes}}
+    eps = [(make_episode(10, seed=0), EpisodeMeta(song_id="new", task="", source="s",
+                                                  license="CC0", extra={"episode": figures})),
+           (make_episode(12, seed=1), EpisodeMeta(song_id="old", task="", source="s",
+                                                  license="CC0", extra={}))]
+    shards.write_dataset(eps, tmp_path / "ds")
+    monkeypatch.setattr(common.console, "width", 200)  # one row per song, no wrapping
+    res = RUNNER.invoke(app, ["info", str(tmp_path / "ds")])
+    assert res.exit_code == 0, res.output
+    new = next(ln for ln in res.output.splitlines() if "new" in ln)
+    # plan: not planned 0.05 + let go 0.20; physics: missed 0.10 + late 0.02 + let go 0.03
+    assert "0.750 / 0.875 / 0.600" in new and "0.250 / 0.150" in new
+    old = next(ln for ln in res.output.splitlines() if "old" in ln)
+    assert "- / - / -" in old  # shards built before the figures: a dash, not a crash

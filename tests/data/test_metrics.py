@@ -102,6 +102,61 @@ def test_coverage_counts_goal_on_steps_with_the_key_down():
         coverage(keys[:5], goal)
 
 
+def test_coverage_losses_name_the_cause_of_every_goal_on_step():
+    """One note per cause, on its own key: the fractions are exact, in the documented order."""
+    from pandora_data.metrics import COVERAGE_CAUSES, coverage, coverage_losses, schedule_keys
+
+    n = 12
+    goal = np.zeros((n, 89))
+    keys = np.zeros((n, 88), dtype=bool)
+    kof = np.full((n, 10), -1)  # the fingering: finger per key
+    led = np.full((n, 10), -1)  # the plan's press schedule
+    notes = {}
+    for f, key in enumerate(range(40, 48)):
+        goal[2:8, key] = 1  # eight 6-step notes, 48 goal-on steps
+        notes[key] = f
+    # 40: held throughout, and the key still down one step after the plan let go (return travel)
+    kof[2:8, 0] = 40
+    led[1:7, 0] = 40
+    keys[2:8, 40] = True
+    # 41: no finger anywhere
+    # 42: fingered, never planned (dropped)
+    kof[2:8, 2] = 42
+    # 43: planned to step 5, the goal holds to 7: two steps let go by the plan, down otherwise
+    kof[2:8, 3] = 43
+    led[1:6, 3] = 43
+    keys[2:6, 43] = True
+    # 44: planned from step 4 (and the key follows): two steps of plan gap
+    kof[2:8, 4] = 44
+    led[4:8, 4] = 44
+    keys[4:8, 44] = True
+    # 45: commanded throughout, never goes down
+    kof[2:8, 5] = 45
+    led[1:8, 5] = 45
+    # 46: commanded throughout, down one step late, up two steps early
+    kof[2:8, 6] = 46
+    led[1:8, 6] = 46
+    keys[3:6, 46] = True
+    # 47: commanded throughout, bounces up at step 4 (from the left hand's finger 7)
+    kof[2:8, 7] = 47
+    led[1:8, 7] = 47
+    keys[2:8, 47] = True
+    keys[4, 47] = False
+    keys[0, 30] = True  # a wrong key counts nowhere
+    out = coverage_losses(keys, goal, schedule_keys(kof), schedule_keys(led))
+    assert tuple(out) == COVERAGE_CAUSES
+    want = {"down": 6 + 4 + 4 + 3 + 5, "unfingered": 6, "unplanned": 6, "plan_let_go": 2,
+            "plan_gap": 2, "key_missed": 6, "key_late": 1, "key_let_go": 2, "key_bounced": 1}
+    assert out == {c: pytest.approx(want[c] / 48, abs=1e-4) for c in COVERAGE_CAUSES}
+    assert out["down"] == pytest.approx(coverage(keys, goal), abs=1e-4)
+    # No goal: nothing lost; mismatched lengths are an error.
+    none = coverage_losses(np.zeros((3, 88)), np.zeros((3, 89)), np.zeros((3, 88), bool),
+                           np.zeros((3, 88), bool))
+    assert none["down"] == 1.0 and sum(none.values()) == 1.0
+    with pytest.raises(ValueError):
+        coverage_losses(keys[:5], goal, schedule_keys(kof), schedule_keys(led))
+
+
 def test_onset_f1_bound_never_falls_below_the_final_f1():
     """After every prefix of an episode the bound is at least the whole episode's onset F1, and
     it counts a goal onset as missed only once its tolerance has passed: a key that goes down

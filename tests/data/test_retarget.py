@@ -54,6 +54,19 @@ def test_stage_writes_episode_and_report(song_dir):
         assert 0.0 <= report[key]["coverage"] <= 1.0
     _, meta = tables.read_table(song_dir.episode)
     assert meta["replay"] == report["replay"]  # the episode carries its figures (for info)
+    # Where the key-down time went: every goal-on step once, the key-down ones the coverage.
+    from pandora_data.metrics import COVERAGE_CAUSES
+
+    assert meta["coverage_causes"] == report["coverage_causes"]
+    for key in ("replay", "nominal_replay"):
+        causes = report["coverage_causes"][key]
+        assert tuple(causes) == COVERAGE_CAUSES
+        assert sum(causes.values()) == pytest.approx(1.0, abs=1e-3)
+        assert causes["down"] == pytest.approx(report[key]["coverage"], abs=1e-3)
+    # The configured plan lets go one step before the goal (hold_steps -1), so the kept pass
+    # loses at least a step per note to the plan's release where it kept that plan.
+    if report["plan"] == "configured":
+        assert report["coverage_causes"]["replay"]["plan_let_go"] > 0
     assert report["plan"] in ("configured", "held", "spliced")
     assert report["hold_steps_let_go_by_ik"] == 0  # retarget.hold_tol_mm is off by default
     assert set(report["ik_error_mm"]) == {"median", "p95"}
