@@ -4,7 +4,9 @@ Copies the align outputs of ``--song``s of an existing work dir (e.g. ``pandora-
 manifests/demo.toml -w W``) into a scratch folder per variant, runs only the retarget stage with
 each variant's options, two songs at a time, and prints per song and on average the corrected
 expert's RoboPianist per-step F1, note-onset F1, key-down coverage and wrong onsets, the stage's
-CPU seconds per second of music, and the nominal's (the plan open loop) figures. Single
+CPU seconds per second of music, and the nominal's (the plan open loop) figures; ``plan_lost``
+and ``physics_lost`` split the goal's key-down time the expert misses into what its plan did not
+command and what the physics did not follow (the report's ``coverage_causes``). Single
 closed-loop passes (``--set retarget.correction_passes=0 --set retarget.held_plan=false``) make a
 cheap, deterministic proxy on MIDI-only songs.
 
@@ -32,14 +34,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pandora_data.config import check_options, parse_assignments  # noqa: E402
 
-_FIGURES = ("f1", "onset_f1", "coverage", "wrong", "cpu_s_per_music_s", "nominal_f1",
-            "nominal_onset_f1", "nominal_coverage")
+_FIGURES = ("f1", "onset_f1", "coverage", "plan_lost", "physics_lost", "wrong",
+            "cpu_s_per_music_s", "nominal_f1", "nominal_onset_f1", "nominal_coverage")
 
 
 def _one(job: tuple[str, str, str, dict]) -> tuple[str, str, dict]:
     """Runs the retarget stage of one song of ``workdir`` in ``scratch`` with ``options``."""
     from bench_retarget import copy_aligned
 
+    from pandora_data.metrics import lost_to
     from pandora_data.runner import StageContext
     from pandora_data.schema import CONTROL_TIMESTEP_S
     from pandora_data.stages import retarget
@@ -53,7 +56,11 @@ def _one(job: tuple[str, str, str, dict]) -> tuple[str, str, dict]:
     rep = retarget.run(ctx)
     cpu = time.process_time() - c0
     r, nom = rep["replay"], rep["nominal_replay"]
+    plan_lost, physics_lost = lost_to(rep["coverage_causes"]["replay"])
     return scratch, name, {"f1": r["f1"], "onset_f1": r["onset_f1"], "coverage": r["coverage"],
+                           # the goal's key-down time the plan did not command / the physics
+                           # did not follow (metrics.COVERAGE_CAUSES)
+                           "plan_lost": plan_lost, "physics_lost": physics_lost,
                            "wrong": rep["onsets_wrong"],
                            "cpu_s_per_music_s": cpu / (rep["frames"] * CONTROL_TIMESTEP_S),
                            "nominal_f1": nom["f1"], "nominal_onset_f1": nom["onset_f1"],

@@ -286,11 +286,11 @@ def _check_dataset_dir(path: Path) -> None:
 
 def _lost(causes: dict[str, float] | None) -> str:
     """The goal's key-down time the plan did not command / the physics did not follow."""
+    from pandora_data.metrics import lost_to
+
     if not causes:
         return "-"  # shards built before the retarget stage reported the causes
-    plan = sum(v for k, v in causes.items() if k.startswith(("un", "plan_")))
-    physics = sum(v for k, v in causes.items() if k.startswith("key_"))
-    return f"{plan:.3f} / {physics:.3f}"
+    return " / ".join(f"{v:.3f}" for v in lost_to(causes))
 
 
 @app.command()

@@ -165,17 +165,19 @@ def coverage(key_states: np.ndarray, goals: np.ndarray) -> float:
 # Where a goal-on (step, key) pair's key-down time went, in the order :func:`coverage_losses`
 # assigns them: the key down (the coverage), then what the plan did not command, then what
 # the physics did not follow.
-COVERAGE_CAUSES = (
-    "down",          # the key is down: the coverage itself
+PLAN_CAUSES = (
     "unfingered",    # no finger of the fingering or the plan ever takes the note
     "unplanned",     # the fingering takes it, the plan never presses it (dropped as unreachable)
     "plan_let_go",   # the plan's press of the note has ended (release timing, a hold cut)
     "plan_gap",      # the plan presses the note later, or again, but not at this step
+)
+PHYSICS_CAUSES = (
     "key_missed",    # commanded, but the key never goes down during the note
     "key_late",      # commanded, the key not down yet (the press still travelling)
     "key_let_go",    # commanded, the key already back up for the rest of the note
     "key_bounced",   # commanded, the key up between two of its down steps
 )
+COVERAGE_CAUSES = ("down", *PLAN_CAUSES, *PHYSICS_CAUSES)
 
 
 def schedule_keys(key_of_finger: np.ndarray) -> np.ndarray:
@@ -246,3 +248,12 @@ def coverage_losses(key_states: np.ndarray, goals: np.ndarray, fingered: np.ndar
             counts["key_let_go"] += int((steps > last).sum())
             counts["key_bounced"] += int(((steps > first) & (steps < last)).sum())
     return {c: round(n / on, 4) for c, n in counts.items()}
+
+
+def lost_to(causes: dict[str, float]) -> tuple[float, float]:
+    """(plan, physics): the goal's key-down time the plan did not command (fingering and plan
+    causes) and the time the physics did not follow (the ``key_*`` causes), from
+    :func:`coverage_losses`'s fractions."""
+    plan = sum(causes[c] for c in PLAN_CAUSES)
+    physics = sum(causes[c] for c in PHYSICS_CAUSES)
+    return round(plan, 4), round(physics, 4)

@@ -69,6 +69,11 @@ class RetargetConfig:
         transport_speed: forearm travel speed the press schedule leaves time for (m/s).
         jump_m: a hand's next onset this far (y, m) from a key it holds is a leap: the hold is
             cut for the forearm's travel (``transport_speed``).
+        leap_reach_m: a hand holding a key before a leap already reaches this far toward the
+            onset, so its hold is cut for the travel over the rest of the distance only (m; 0:
+            the whole distance). Nocturne (per-step F1 / onset F1 / coverage): 0.667 / 0.920 /
+            0.533 at 0, 0.649 / 0.896 / 0.497 at 0.04, 0.650 / 0.856 / 0.500 at 0.08: the
+            keys held longer do not stay down while the forearm travels.
         drop_mm: a press whose IK error stays above this is dropped or handed over (mm).
         gate_mm: a finger this far (y) from its key when it should come down waits above (mm).
             Nocturne onset F1: 0.79-0.81 at 8 and 14 mm against 0.838 at 11.
@@ -175,6 +180,7 @@ class RetargetConfig:
     min_hand_gap_m: float = MIN_HAND_GAP_M
     hover_weight: float = 0.2
     transport_speed: float = 0.6
+    leap_reach_m: float = 0.0
     jump_m: float = 0.06
     drop_mm: float = 8.0
     gate_mm: float = 11.0
@@ -217,6 +223,7 @@ class RetargetConfig:
             "transport_speed": self.transport_speed >= 0.0,
             "drop_mm": self.drop_mm >= 0.0,
             "jump_m": self.jump_m >= 0.0,
+            "leap_reach_m": self.leap_reach_m >= 0.0,
             "gate_mm": self.gate_mm >= 0.0,
             "joint_kp": 0.0 <= self.joint_kp <= 5.0,
             "wrist_kp": 0.0 <= self.wrist_kp <= 5.0,

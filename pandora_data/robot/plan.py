@@ -135,7 +135,7 @@ def expert_targets(fingertips: np.ndarray, kof: np.ndarray, cfg: RetargetConfig,
 
     base = cfg.lead_steps
     led = release_for_jumps(lead_schedule(kof, base, cfg.hold_steps, cfg.hold_near_m),
-                            cfg.transport_speed, jump_m=cfg.jump_m)
+                            cfg.transport_speed, jump_m=cfg.jump_m, reach_m=cfg.leap_reach_m)
     if cut is not None:
         led = np.where(cut, -1, led)
     targets = robot_targets(fingertips, led, press_depth_m=cfg.press_depth_m,
@@ -244,7 +244,7 @@ def infeasible_holds(led: np.ndarray, error: np.ndarray, tol_m: float) -> np.nda
 
 
 def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONTROL_TIMESTEP_S,
-                      jump_m: float = _JUMP_M) -> np.ndarray:
+                      jump_m: float = _JUMP_M, reach_m: float = 0.0) -> np.ndarray:
     """Ends held keys early where the same hand must leap to its next onset.
 
     A hand holding keys (a bass note) while its next onset lies far from them (centroids ``_JUMP_M``
@@ -253,9 +253,15 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
     never shorter than ``_MIN_HOLD_STEPS`` (the onset itself is what is scored; a note that
     cannot be held is better released than dragging the hand away from the next one).
 
+    A hand still holding the key is not where it held it from: its other fingers already
+    spread toward the onset, so with ``reach_m`` the forearm's travel after the release is the
+    distance less that reach (a hold nearer than ``reach_m`` to the onset is not cut at all).
+
     Args:
         led: (T, 10) key each finger presses per step (-1 none).
         speed_m_s: forearm transport speed the schedule allows for (m/s); <= 0 disables.
+        jump_m: a held key this far (y) from the onset's keys' centroid makes it a leap (m).
+        reach_m: how far toward the onset the hand reaches while holding (m; 0: nowhere).
 
     Returns:
         a new (T, 10) schedule.
@@ -283,7 +289,7 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
                 dist = abs(goal_y - y[key])
                 if dist < jump_m:  # the hand plays both from about one position: keep holding
                     continue
-                need = int(np.ceil(dist / speed_m_s / dt))
+                need = int(np.ceil(max(dist - reach_m, 0.0) / speed_m_s / dt))
                 if end <= t0 - need:
                     continue
                 start = end - 1

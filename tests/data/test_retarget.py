@@ -228,6 +228,16 @@ def test_release_for_jumps_frees_the_hand_before_a_leap():
     out = release_for_jumps(solo, speed_m_s=0.6)
     assert (out[12:20, 9] == bass).all() and (out[:2, 9] == chord).all()
     assert (out[6:12, 9] == -1).all()
+    # A hand that reaches part of the way while holding lets go later, by that part's travel.
+    from pandora_data.piano import geometry
+
+    dist = abs(geometry().center[chord, 1] - geometry().center[bass, 1])
+    reach = release_for_jumps(led, speed_m_s=0.6, reach_m=dist / 2)
+    full_need = 12 - int(np.argmax(release_for_jumps(led, 0.6)[:, 9] < 0))
+    half_need = 12 - int(np.argmax(reach[:, 9] < 0))
+    assert half_need == int(np.ceil(dist / 2 / 0.6 / schema.CONTROL_TIMESTEP_S))
+    assert 0 < half_need < full_need
+    assert (reach[12:, 9] == -1).all()  # still let go by the leap's onset
 
 
 def test_holds_to_cut_lets_go_only_where_the_configured_release_played_better():
