@@ -255,7 +255,7 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
 
     A hand still holding the key is not where it held it from: its other fingers already
     spread toward the onset, so with ``reach_m`` the forearm's travel after the release is the
-    distance less that reach (a hold nearer than ``reach_m`` to the onset is not cut at all).
+    distance less that reach (a hold nearer than ``reach_m`` is let go at the onset only).
 
     Args:
         led: (T, 10) key each finger presses per step (-1 none).
