@@ -111,37 +111,26 @@ def test_coverage_losses_name_the_cause_of_every_goal_on_step():
     keys = np.zeros((n, 88), dtype=bool)
     kof = np.full((n, 10), -1)  # the fingering: finger per key
     led = np.full((n, 10), -1)  # the plan's press schedule
-    notes = {}
-    for f, key in enumerate(range(40, 48)):
-        goal[2:8, key] = 1  # eight 6-step notes, 48 goal-on steps
-        notes[key] = f
-    # 40: held throughout, and the key still down one step after the plan let go (return travel)
-    kof[2:8, 0] = 40
-    led[1:7, 0] = 40
-    keys[2:8, 40] = True
-    # 41: no finger anywhere
-    # 42: fingered, never planned (dropped)
-    kof[2:8, 2] = 42
-    # 43: planned to step 5, the goal holds to 7: two steps let go by the plan, down otherwise
-    kof[2:8, 3] = 43
-    led[1:6, 3] = 43
-    keys[2:6, 43] = True
-    # 44: planned from step 4 (and the key follows): two steps of plan gap
-    kof[2:8, 4] = 44
-    led[4:8, 4] = 44
-    keys[4:8, 44] = True
-    # 45: commanded throughout, never goes down
-    kof[2:8, 5] = 45
-    led[1:8, 5] = 45
-    # 46: commanded throughout, down one step late, up two steps early
-    kof[2:8, 6] = 46
-    led[1:8, 6] = 46
-    keys[3:6, 46] = True
-    # 47: commanded throughout, bounces up at step 4 (from the left hand's finger 7)
-    kof[2:8, 7] = 47
-    led[1:8, 7] = 47
-    keys[2:8, 47] = True
-    keys[4, 47] = False
+    # Every note is goal-on at steps 2-7 (eight 6-step notes, 48 goal-on steps); per key, its
+    # finger's fingered steps, planned steps and the key's down steps (half-open ranges).
+    notes = {
+        40: ((2, 8), (1, 7), [(2, 8)]),  # held; still down a step after the plan let go
+        41: (None, None, []),  # no finger anywhere
+        42: ((2, 8), None, []),  # fingered, never planned (dropped)
+        43: ((2, 8), (1, 6), [(2, 6)]),  # the plan lets go two steps early
+        44: ((2, 8), (4, 8), [(4, 8)]),  # the plan starts two steps late: a gap
+        45: ((2, 8), (1, 8), []),  # commanded throughout, never down
+        46: ((2, 8), (1, 8), [(3, 6)]),  # down a step late, up two steps early
+        47: ((2, 8), (1, 8), [(2, 4), (5, 8)]),  # bounces up at step 4 (left hand, finger 7)
+    }
+    for f, (key, (fingered, planned, down)) in enumerate(notes.items()):
+        goal[2:8, key] = 1
+        if fingered:
+            kof[slice(*fingered), f] = key
+        if planned:
+            led[slice(*planned), f] = key
+        for span in down:
+            keys[slice(*span), key] = True
     keys[0, 30] = True  # a wrong key counts nowhere
     out = coverage_losses(keys, goal, schedule_keys(kof), schedule_keys(led))
     assert tuple(out) == COVERAGE_CAUSES
