@@ -41,7 +41,7 @@ class PolicyConfig:
     n_pred: int = 16
     # Steps of each chunk executed before the next is sampled. At temperature 0, re-planning every 2
     # steps instead scored 0.461 against 0.470 per-step F1 on 9 unseen chorales and 0.559 against
-    # 0.688 for the demo policy on its own songs, at 4x the DDIM calls (README, "What to expect").
+    # 0.688 for the demo policy on its own songs, at 4x the DDIM calls (docs/measurements.md).
     n_act: int = 8
     down_dims: tuple[int, ...] = SEED_DOWN_DIMS
     kernel_size: int = 5
@@ -57,26 +57,26 @@ class PolicyConfig:
     # 0.682 and 0.688 / 0.716. Sampled residuals sound wrong keys.
     temperature: float = 0.0
     # x0 ("sample") prediction: on CPU schedules (hundreds to a few thousand steps) epsilon
-    # prediction has not learnt the residual yet (README, "Choosing the prediction").
+    # prediction has not learnt the residual yet (README, "What to expect": "Choosing the prediction").
     prediction: str = "sample"
     residual: bool = True
     use_fingertips: bool = False
     # Condition on the IK nominal of the observed steps too (the expert's closed-loop correction
     # depends on where the plan wants the joints). Off by default: 5 chorales, 3000 steps, unseen
-    # F1 0.433 with it against 0.452 without (README, "What to expect").
+    # F1 0.433 with it against 0.452 without (docs/measurements.md).
     use_nominal: bool = False
     # The IK nominal of every step of the prediction window as local conditioning: channels beside
     # the denoised chunk, aligned step by step (a linear probe of the residual at step t gains most
     # from the plan at t-1, t and t+1; the global conditioning only sees the observed steps). It
     # fits the training songs better (3000 steps, 5 chorales: loss 0.0067 against 0.0119) and
     # generalises worse: unseen per-step F1 0.472 against 0.494 (5 songs), 0.495 against 0.507
-    # (15 songs; README, "What to expect"). Off by default.
+    # (15 songs; docs/measurements.md). Off by default.
     local_nominal: bool = False
     # How residual targets are normalised (:class:`pandora_policy.data.Normalizer`): "minmax" to
     # [-1, 1], or "standard" (mean 0, unit std per dimension: min-max leaves the residual at a std
     # of about 0.1 against the diffusion noise's 1). Standard fits slightly better teacher-forced
     # (unseen R^2 -0.03 -> +0.01) and plays the same: 5 chorales, 3000 steps, unseen per-step F1
-    # 0.500 against 0.503 (README, "Why a learnt residual loses to the nominal").
+    # 0.500 against 0.503 (docs/measurements.md, "Why a learnt residual loses to the nominal").
     target_scaling: str = MINMAX
     action_dim: int = ACTION_DIM
     extra: dict = field(default_factory=dict)
