@@ -13,6 +13,10 @@ without training anything:
   ``arm``);
 * ``jitter=E``: uniform noise of +-E rad|m on every residual entry (E = 1e-6 is below float32's
   resolution of most commands: how much of the expert's figure survives any deviation at all);
+* ``noise=E`` / ``noise=E/S``: the nominal alone plus uniform noise of +-E rad|m (seed S, default
+  0): what any deviation from the nominal costs *it*. The stored nominal is the best of several
+  open-loop replays (``retarget.nominal_passes``), so its figure is a selected sample of a chaotic
+  system; a policy's residual is compared fairly against the nominal's own spread;
 * ``probe=L``: the residual plus L times the error of a ridge probe fitted on the train split
   (``benchmarks/diag_policy_fit.py``'s features: the state, its one-step difference and the
   nominal at t-1, t, t+1). L = 1 is the probe itself, teacher-forced (a structured, realistic
@@ -96,6 +100,10 @@ def perturbed(res: np.ndarray, variant: str, probe: np.ndarray | None) -> np.nda
     if name == "jitter":
         rng = np.random.default_rng(_JITTER_SEED)
         return res + rng.uniform(-float(arg), float(arg), res.shape)
+    if name == "noise":
+        scale, _, seed = arg.partition("/")
+        rng = np.random.default_rng(int(seed) if seed else _JITTER_SEED)
+        return rng.uniform(-float(scale), float(scale), res.shape)
     if name == "probe":
         assert probe is not None
         return res + float(arg) * (probe - res)
