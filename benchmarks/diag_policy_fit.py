@@ -34,25 +34,35 @@ _HAND_ACTIONS = 44  # both hands' actuators; the sustain is the same in action a
 _RIDGE = 1e-3  # ridge strength, relative to the number of samples
 
 
+def feature_rows(state: np.ndarray, prev: np.ndarray, before: np.ndarray, nominal: np.ndarray,
+                 after: np.ndarray) -> np.ndarray:
+    """(n, F) probe features from n steps' state, the state a step before, and the nominal at
+    t-1, t and t+1 (the probe's one layout; a constant column last)."""
+    return np.hstack([state, state - prev, before, nominal, after, np.ones((len(state), 1))])
+
+
 def _probe_features(frames: dict) -> np.ndarray:
     s = frames["observation.state"].astype(np.float64)
     nom = frames["action.nominal"].astype(np.float64)
-    prev = np.vstack([s[:1], s[:-1]])
-    before = np.vstack([nom[:1], nom[:-1]])
-    after = np.vstack([nom[1:], nom[-1:]])
-    return np.hstack([s, s - prev, before, nom, after, np.ones((len(s), 1))])
+    return feature_rows(s, np.vstack([s[:1], s[:-1]]), np.vstack([nom[:1], nom[:-1]]), nom,
+                        np.vstack([nom[1:], nom[-1:]]))
 
 
 def _residual(frames: dict) -> np.ndarray:
     return (frames["action"] - frames["action.nominal"])[:, :_HAND_ACTIONS].astype(np.float64)
 
 
+def ridge_weights(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
+    """Ridge regression weights (F, K) of ``y`` on ``x``, the strength relative to len(x)."""
+    return np.linalg.solve(x.T @ x + ridge * len(x) * np.eye(x.shape[1]), x.T @ y)
+
+
 def fit_probe(reader, episodes, residual=_residual) -> np.ndarray:
     """The ridge probe's weights (F, 44), fitted on ``episodes``: ``_probe_features @ w``
     predicts ``residual`` (the 44 hand actuators' residual of an episode's frames)."""
-    x = np.vstack([_probe_features(reader.episode(i)) for i in episodes])
-    y = np.vstack([residual(reader.episode(i)) for i in episodes])
-    return np.linalg.solve(x.T @ x + _RIDGE * len(x) * np.eye(x.shape[1]), x.T @ y)
+    frames = [reader.episode(i) for i in episodes]
+    return ridge_weights(np.vstack([_probe_features(f) for f in frames]),
+                         np.vstack([residual(f) for f in frames]), _RIDGE)
 
 
 def _r2(pred: np.ndarray, true: np.ndarray) -> tuple[float, float]:

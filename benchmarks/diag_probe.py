@@ -40,7 +40,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from diag_policy_fit import _HAND_ACTIONS, _probe_features, _r2  # noqa: E402
+from diag_policy_fit import (  # noqa: E402
+    _HAND_ACTIONS,
+    _probe_features,
+    _r2,
+    feature_rows,
+    ridge_weights,
+)
 from diag_residual import _residual  # noqa: E402
 
 _FEATURE_SETS = ("base", "+piano", "+goal", "+piano+goal")
@@ -85,9 +91,7 @@ class RidgeProbe:
 
     def __init__(self, x: np.ndarray, y: np.ndarray, ridge: float) -> None:
         self.standard, self.mean = _Standard(x), y.mean(0)
-        xs = self.standard(x)
-        self.weights = np.linalg.solve(xs.T @ xs + ridge * len(xs) * np.eye(xs.shape[1]),
-                                       xs.T @ (y - self.mean))
+        self.weights = ridge_weights(self.standard(x), y - self.mean, ridge)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         return self.standard(x) @ self.weights + self.mean
@@ -139,10 +143,11 @@ def _play(job: tuple[str, int, RidgeProbe | None]) -> tuple[str, dict]:
             state = obs[STATE].astype(np.float64)
             action = nominal[t].copy()
             if predict is not None:
-                # diag_policy_fit's features of step t, from what the rollout has observed.
-                x = np.hstack([state, state - prev, nominal[max(t - 1, 0)], nominal[t],
-                               nominal[min(t + 1, n - 1)]])
-                action[:_HAND_ACTIONS] += predict(x[None])[0]
+                # diag_policy_fit's features of step t, from what the rollout has observed
+                # (without the constant column, as features() has them).
+                x = feature_rows(state[None], prev[None], nominal[None, max(t - 1, 0)],
+                                 nominal[None, t], nominal[None, min(t + 1, n - 1)])[:, :-1]
+                action[:_HAND_ACTIONS] += predict(x)[0]
             prev = state
             obs, over = env.step(action)
             if over:
