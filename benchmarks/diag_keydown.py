@@ -24,41 +24,40 @@ import numpy as np  # noqa: E402
 
 from pandora_data import metrics, tables  # noqa: E402
 from pandora_data.schema import NUM_KEYS  # noqa: E402
+from pandora_data.stages.retarget import fingered_key_of_finger  # noqa: E402
 
 _EXTRA = "retarget_extra.parquet"
 # Short column heads for the causes, in metrics.COVERAGE_CAUSES order.
 _HEADS = ("down", "unfing", "unplan", "p_letgo", "p_gap", "k_miss", "k_late", "k_letgo", "k_bounce")
 
 
-def _runs(on: np.ndarray) -> list[tuple[int, int]]:
-    d = np.diff(np.concatenate([[0], on.astype(int), [0]]))
-    return list(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0], strict=True))
-
-
-def causes(song_dir: Path) -> dict[str, dict[str, float]]:
-    """{"expert" | "nominal": coverage_losses(...)} of one finished song folder."""
+def _load(song_dir: Path) -> tuple[dict, dict]:
+    """A finished song folder's ``retarget_extra.parquet`` and ``trajectory.parquet`` columns."""
     extra, _ = tables.read_table(song_dir / _EXTRA)
     traj, _ = tables.read_table(song_dir / "trajectory.parquet")
+    return extra, traj
+
+
+def causes(extra: dict, traj: dict) -> dict[str, dict[str, float]]:
+    """{"expert" | "nominal": coverage_losses(...)} of one song's files."""
     n = len(extra["key_states"])
     goal = np.asarray(traj["goal"])[:n]
-    kof = np.where(np.asarray(traj["fingering"])[:n] > 0, np.asarray(traj["key_of_finger"])[:n],
-                   -1)
+    kof = fingered_key_of_finger(np.asarray(traj["fingering"])[:n],
+                                 np.asarray(traj["key_of_finger"])[:n])
     fingered = metrics.schedule_keys(kof)
     planned = metrics.schedule_keys(np.asarray(extra["led_key_of_finger"])[:n])
     return {name: metrics.coverage_losses(np.asarray(extra[col]), goal, fingered, planned)
             for name, col in (("expert", "key_states"), ("nominal", "nominal_key_states"))}
 
 
-def timing(song_dir: Path) -> None:
-    """Key-down start/end minus goal start/end histograms, and notes never pressed."""
-    extra, _ = tables.read_table(song_dir / _EXTRA)
-    traj, _ = tables.read_table(song_dir / "trajectory.parquet")
+def timing(name: str, extra: dict, traj: dict) -> str:
+    """Key-down start/end minus goal start/end histograms, and notes never pressed (a line)."""
     keys = np.asarray(extra["key_states"]).astype(bool)
     n = len(keys)
     goal = np.asarray(traj["goal"])[:n, :NUM_KEYS] > 0.5
     never, starts, ends = 0, Counter(), Counter()
     for key in range(NUM_KEYS):
-        for s, e in _runs(goal[:, key]):
+        for s, e in metrics.note_runs(goal[:, key]):
             down = keys[s:e, key]
             if not down.any():
                 never += 1
@@ -71,8 +70,8 @@ def timing(song_dir: Path) -> None:
                 b += 1
             starts[int(a - s)] += 1
             ends[int(b + 1 - e)] += 1
-    print(f"  {song_dir.name}: notes never pressed {never}; key-down start - goal start "
-          f"{dict(sorted(starts.items()))}; key-down end - goal end {dict(sorted(ends.items()))}")
+    return (f"  {name}: notes never pressed {never}; key-down start - goal start "
+            f"{dict(sorted(starts.items()))}; key-down end - goal end {dict(sorted(ends.items()))}")
 
 
 def main() -> None:
@@ -88,8 +87,12 @@ def main() -> None:
                  f"{', '.join(map(str, args.paths))}; run the retarget stage first")
     rows = {"expert": [], "nominal": []}
     print(f"{'song':<28} {'who':<8} " + " ".join(f"{h:>8}" for h in _HEADS))
+    timings = []  # printed after the table, each song's files read once
     for d in songs:
-        for who, c in causes(d).items():
+        files = _load(d)
+        if args.timing:
+            timings.append(timing(d.name, *files))
+        for who, c in causes(*files).items():
             rows[who].append([c[k] for k in metrics.COVERAGE_CAUSES])
             print(f"{d.name:<28} {who:<8} " + " ".join(f"{v:8.3f}" for v in rows[who][-1]))
     if len(songs) > 1:
@@ -97,9 +100,8 @@ def main() -> None:
             mean = np.mean(r, axis=0)
             print(f"{'mean of ' + str(len(songs)):<28} {who:<8} "
                   + " ".join(f"{v:8.3f}" for v in mean))
-    if args.timing:
-        for d in songs:
-            timing(d)
+    for line in timings:
+        print(line)
 
 
 if __name__ == "__main__":

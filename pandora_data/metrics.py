@@ -180,6 +180,13 @@ PHYSICS_CAUSES = (
 COVERAGE_CAUSES = ("down", *PLAN_CAUSES, *PHYSICS_CAUSES)
 
 
+def note_runs(on: np.ndarray) -> list[tuple[int, int]]:
+    """(start, end) of each run of True in a (T,) bool array: one key's notes (end exclusive)."""
+    d = np.diff(np.concatenate([[0], np.asarray(on, dtype=np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(),
+                    strict=True))
+
+
 def schedule_keys(key_of_finger: np.ndarray) -> np.ndarray:
     """(T, 10) key index per finger (-1: none) -> (T, 88) bool, the keys some finger takes."""
     kof = np.asarray(key_of_finger)
@@ -221,11 +228,8 @@ def coverage_losses(key_states: np.ndarray, goals: np.ndarray, fingered: np.ndar
     on = int(true.sum())
     if not on:
         return {c: float(c == "down") for c in COVERAGE_CAUSES}
-    edges = np.diff(np.vstack([np.zeros((1, NUM_KEYS), np.int8), true.astype(np.int8),
-                               np.zeros((1, NUM_KEYS), np.int8)]), axis=0)
     for key in np.flatnonzero(true.any(axis=0)):
-        for s, e in zip(np.flatnonzero(edges[:, key] == 1), np.flatnonzero(edges[:, key] == -1),
-                        strict=True):
+        for s, e in note_runs(true[:, key]):
             down, plan = pred[s:e, key], planned[s:e, key]
             counts["down"] += int(down.sum())
             up_plan = ~down & ~plan  # up, and the plan not commanding the key

@@ -89,6 +89,12 @@ def _fit_length(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
 
+def fingered_key_of_finger(fingering: np.ndarray, key_of_finger: np.ndarray) -> np.ndarray:
+    """trajectory.parquet's key per finger where its fingering marks the finger pressing, else -1
+    (the (T, 10) schedule the stage retargets)."""
+    return np.where(np.asarray(fingering) > 0, np.asarray(key_of_finger), -1)
+
+
 def _read_trajectory(ctx: StageContext, n: int) -> dict[str, np.ndarray]:
     """trajectory.parquet fitted to the episode's n steps (goal, fingertips, fingering, kof)."""
     wd = ctx.wd
@@ -107,7 +113,7 @@ def _read_trajectory(ctx: StageContext, n: int) -> dict[str, np.ndarray]:
         "goal": _fit_length(np.asarray(traj["goal"], np.float32), n),
         "fingertips": _fit_length(np.asarray(traj["fingertips"], np.float64), n),
         "fingering": fingering,
-        "kof": np.where(fingering > 0, _fit_length(np.asarray(traj["key_of_finger"]), n), -1),
+        "kof": fingered_key_of_finger(fingering, _fit_length(np.asarray(traj["key_of_finger"]), n)),
         "source": _fit_length(np.asarray(source, np.int64), n) if source is not None else
         np.full((n, schema.NUM_FINGERS), schema.FINGERTIPS_PLANNER, np.int64),
     }
