@@ -2,14 +2,16 @@
 
 A stage is a module in :mod:`pandora_data.stages` exposing ``STAGE = StageSpec(...)``. The runner
 hashes the files and parameters a stage declares as inputs, and its code (the stage's ``VERSION``
-and the source of its modules); when a song's report for that stage records the same hashes and
-every declared output exists, the stage is skipped. Where the songs run (this process, worker
-processes, Ray) is an executor's job (:mod:`pandora_data.executors`). The report is written
-last, after all outputs have been renamed into place, so it marks a finished stage.
+and the code of its modules, docstrings and comments left out); when a song's report for that
+stage records the same hashes and every declared output exists, the stage is skipped. Where the
+songs run (this process, worker processes, Ray) is an executor's job
+(:mod:`pandora_data.executors`). The report is written last, after all outputs have been renamed
+into place, so it marks a finished stage.
 """
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import fcntl
 import importlib
@@ -146,9 +148,27 @@ def code_key(spec: StageSpec) -> dict[str, Any]:
 
 @cache
 def _source_hash(module: str) -> str | None:
+    """The hash of a module's code, without its docstrings and comments.
+
+    Docstrings here carry measured figures that are edited far more often than the code; a
+    corpus of hundreds of songs must not redo hours of retargeting for a docstring. Anything
+    the interpreter runs (statements, constants, names) still changes the hash.
+    """
     found = importlib.util.find_spec(module)
     origin = found.origin if found is not None else None
-    return file_hash(origin) if origin and Path(origin).is_file() else None
+    if not origin or not Path(origin).is_file():
+        return None
+    try:
+        tree = ast.parse(Path(origin).read_text(encoding="utf-8"))
+    except (SyntaxError, UnicodeDecodeError):
+        return file_hash(origin)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+                and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return text_hash(ast.dump(tree, include_attributes=False))
 
 
 def _same_inputs(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:

@@ -161,3 +161,16 @@ def test_a_new_stage_version_or_changed_code_reruns_the_stage(tmp_path: Path,
     mod.write_text("X = 2\n")
     runner._source_hash.cache_clear()
     assert runner.run_stage("fetch", ctx)["skipped"] is False
+    # Docstrings and comments (where measured figures live) are not the algorithm: no re-run.
+    mod.write_text('"""A module."""\n\n# a comment\nX = 2  # why two\n\n\ndef f():\n'
+                   '    """Measured: 0.9."""\n    return X\n')
+    runner._source_hash.cache_clear()
+    assert runner.run_stage("fetch", ctx)["skipped"] is False  # f is new code
+    mod.write_text('"""Edited."""\nX = 2\n\n\ndef f():\n    """Measured: 0.95."""\n'
+                   '    return X\n')
+    runner._source_hash.cache_clear()
+    assert runner.run_stage("fetch", ctx)["skipped"] is True
+    mod.write_text('"""Edited."""\nX = 2\n\n\ndef f():\n    """Measured: 0.95."""\n'
+                   '    return X + 0\n')
+    runner._source_hash.cache_clear()
+    assert runner.run_stage("fetch", ctx)["skipped"] is False
