@@ -66,7 +66,13 @@ class RetargetConfig:
             unchanged, for 38 % more CPU on nocturne: the default stays 1.
         min_hand_gap_m: smallest forearm-to-forearm y distance the IK allows (m).
         hover_weight: IK weight of a hovering finger's (human) target against a pressing one's (1).
-        transport_speed: forearm travel speed the press schedule leaves time for (m/s).
+        transport_speed: forearm travel speed the press schedule leaves time for (m/s). The
+            slides' planned commands could go faster (a 20 cm leap in 4 steps, 1 m/s), but
+            the hands do not play better for it; per-step F1 / onset F1, kept pass, 0.6 ->
+            1.2 -> 1.5 (2026-12-22): nocturne 0.667 / 0.920 -> 0.692 / 0.885 -> 0.646 / 0.858,
+            twinkle 0.953 -> 0.961 -> 0.961, t13 0.710 / 0.897 -> 0.719 / 0.883 -> 0.669 /
+            0.859, v10 0.820 / 0.945 -> 0.781 / 0.941 -> 0.746 / 0.969: the held keys the
+            faster leaps keep are given back by the physics (on onsets).
         jump_m: a hand's next onset this far (y, m) from a key it holds is a leap: the hold is
             cut for the forearm's travel (``transport_speed``).
         leap_reach_m: a hand holding a key before a leap already reaches this far toward the
