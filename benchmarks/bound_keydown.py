@@ -32,12 +32,15 @@ from functools import lru_cache
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+from diag_keydown import song_dirs  # noqa: E402
 
 from pandora_data import metrics, schema, tables  # noqa: E402
 from pandora_data.music.planner import HAND_REACH_THUMB_M  # noqa: E402
 from pandora_data.piano import geometry  # noqa: E402
+from pandora_data.robot.plan import hold_before  # noqa: E402
 from pandora_data.robot.schedule import press_starts  # noqa: E402
 from pandora_data.stages.retarget import fingered_key_of_finger  # noqa: E402
 
@@ -92,45 +95,26 @@ def bound(kof: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, int]:
     y = geometry().center[:, 1]
     keep = metrics.schedule_keys(kof) & goal
     starts = press_starts(kof)
-    n = len(kof)
     cuts = 0
     for h in range(2):
         fingers = range(schema.FINGERS_PER_HAND * h, schema.FINGERS_PER_HAND * (h + 1))
         for t0 in np.nonzero(starts[:, list(fingers)].any(axis=1))[0]:
             new = [int(kof[t0, f]) for f in fingers if starts[t0, f]]
             for f in fingers:
-                # The run of f's key on at t0 - 1, or ended most recently before t0 (a hand
-                # that lets go a step before its onset still has to get there).
-                end = int(t0)
-                while end > 0 and kof[end - 1, f] < 0 and t0 - end < _MAX_LEAP_STEPS:
-                    end -= 1
-                if end == 0 or kof[end - 1, f] < 0 or (end == t0 and starts[t0, f]):
-                    continue
-                key = int(kof[end - 1, f])
+                # A hand that lets go a step before its onset still has to get there.
+                hold = hold_before(kof, int(t0), f, _MAX_LEAP_STEPS)
+                if hold is None or (starts[t0, f] and kof[t0 - 1, f] >= 0):
+                    continue  # none, or f goes legato onto its own next key at t0
+                start, end, key = hold
                 excess = float(np.ptp(y[new + [key]])) - HAND_REACH_THUMB_M
                 if excess <= 0.0:
                     continue
                 need = leap_steps(h, int(np.floor(excess * 1000)))
-                start = end - 1
-                while start > 0 and kof[start - 1, f] == key:
-                    start -= 1
-                while end < n and kof[end, f] == key:
-                    end += 1
                 first = max(int(t0) - need, start + 1)  # the onset step itself is always played
                 if first < end:
                     keep[first:end, key] = False
                     cuts += 1
     return keep, cuts
-
-
-def _song_dirs(paths: list[Path]) -> list[Path]:
-    out = []
-    for p in paths:
-        if (p / "trajectory.parquet").exists():
-            out.append(p)
-        else:
-            out.extend(sorted(d for d in p.iterdir() if (d / "trajectory.parquet").exists()))
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     print(f"{'song':28s} {'goal-on':>8s} {'fingered':>9s} {'bound':>7s} {'F1 bound':>9s} "
           f"{'cuts':>5s} {'expert cov':>11s} {'expert F1':>10s}")
-    for d in _song_dirs(args.paths):
+    for d in song_dirs(args.paths, "trajectory.parquet", "bound_keydown.py",
+                       "run the align stage first"):
         traj, _ = tables.read_table(d / "trajectory.parquet")
         goal = np.asarray(traj["goal"])[:, :schema.NUM_KEYS] > 0.5
         kof = fingered_key_of_finger(np.asarray(traj["fingering"]), np.asarray(traj["key_of_finger"]))

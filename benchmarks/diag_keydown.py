@@ -38,6 +38,17 @@ def _load(song_dir: Path) -> tuple[dict, dict]:
     return extra, traj
 
 
+def song_dirs(paths: list[Path], marker: str, script: str, fix: str) -> list[Path]:
+    """The song folders among ``paths`` (song folders, or work dirs: every song in them) that
+    hold ``marker``; exits with one line naming ``script`` and ``fix`` if there is none."""
+    songs = []
+    for p in paths:
+        songs += [p] if (p / marker).exists() else sorted(d.parent for d in p.glob(f"*/{marker}"))
+    if not songs:
+        sys.exit(f"{script}: no song folder with {marker} among {', '.join(map(str, paths))}; {fix}")
+    return songs
+
+
 def causes(extra: dict, traj: dict) -> dict[str, dict[str, float]]:
     """{"expert" | "nominal": coverage_losses(...)} of one song's files."""
     n = len(extra["key_states"])
@@ -79,12 +90,7 @@ def main() -> None:
     ap.add_argument("paths", type=Path, nargs="+", help="song folders, or a work dir")
     ap.add_argument("--timing", action="store_true", help="also the start/end histograms")
     args = ap.parse_args()
-    songs = []
-    for p in args.paths:
-        songs += [p] if (p / _EXTRA).exists() else sorted(d.parent for d in p.glob(f"*/{_EXTRA}"))
-    if not songs:
-        sys.exit("diag_keydown.py: no song folder with retarget_extra.parquet among "
-                 f"{', '.join(map(str, args.paths))}; run the retarget stage first")
+    songs = song_dirs(args.paths, _EXTRA, "diag_keydown.py", "run the retarget stage first")
     rows = {"expert": [], "nominal": []}
     print(f"{'song':<28} {'who':<8} " + " ".join(f"{h:>8}" for h in _HEADS))
     timings = []  # printed after the table, each song's files read once

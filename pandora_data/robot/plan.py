@@ -55,6 +55,23 @@ def press_end(kof: np.ndarray, t: int, f: int) -> int:
     return end
 
 
+def hold_before(kof: np.ndarray, t0: int, f: int, max_back: int) -> tuple[int, int, int] | None:
+    """``(start, end, key)`` of finger f's press on at step t0 - 1, or else the one that ended
+    most recently, at most ``max_back`` steps before t0 (a finger that lifts a step before its
+    hand leaps still holds until then); the run may go on through t0 (end exclusive). None: no
+    such press."""
+    end = t0
+    while end > 0 and kof[end - 1, f] < 0 and t0 - end < max_back:
+        end -= 1
+    if end == 0 or kof[end - 1, f] < 0:
+        return None
+    key = int(kof[end - 1, f])
+    start = end - 1
+    while start > 0 and kof[start - 1, f] == key:
+        start -= 1
+    return start, press_end(kof, end - 1, f), key
+
+
 def lead_schedule(key_of_finger: np.ndarray, lead: int, hold: int | None = None,
                   hold_near_m: float | None = None) -> np.ndarray:
     """Each finger's press schedule: presses start ``lead`` steps early and end ``hold`` steps
@@ -277,24 +294,16 @@ def release_for_jumps(led: np.ndarray, speed_m_s: float, dt: float = schema.CONT
             new = [f for f in fingers if onset[t0, f]]
             goal_y = float(np.mean(y[led[t0, new]]))
             for f in fingers:
-                # The hold of f that is on, or ended most recently, before t0 (a finger that
-                # lifts one step before leaping with the hand counts too).
-                end = t0
-                while end > 0 and out[end - 1, f] < 0 and t0 - end < _MAX_RELEASE_STEPS:
-                    end -= 1
-                if end == 0 or out[end - 1, f] < 0:
+                hold = hold_before(out, int(t0), int(f), _MAX_RELEASE_STEPS)
+                if hold is None:
                     continue
-                key = out[end - 1, f]
-                end = press_end(out, end - 1, f)  # it may be held on through the onset
+                start, end, key = hold
                 dist = abs(goal_y - y[key])
                 if dist < jump_m:  # the hand plays both from about one position: keep holding
                     continue
                 need = int(np.ceil(max(dist - reach_m, 0.0) / speed_m_s / dt))
                 if end <= t0 - need:
                     continue
-                start = end - 1
-                while start > 0 and out[start - 1, f] == key:
-                    start -= 1
                 cut = max(t0 - need, start + _MIN_HOLD_STEPS)
                 out[cut:end, f] = -1
     return out
